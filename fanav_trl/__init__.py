@@ -1,0 +1,35 @@
+"""fanav_trl: failure-aware learning from demonstration for mapless LiDAR navigation, on TorchRL.
+
+Public names are imported lazily so that learn-only users (``FailureAwareIQLLoss``,
+``RatioReplayBuffer``) never import PyBullet.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.1.0"
+
+_EXPORTS = {
+    "NavEnv": "fanav_trl.sim.env",
+    "PlannerExpert": "fanav_trl.sim.expert",
+    "load_scenario": "fanav_trl.sim.scenario",
+    "load_robot": "fanav_trl.sim.scenario",
+    "RatioReplayBuffer": "fanav_trl.learn.buffers",
+    "FailureAwareIQLLoss": "fanav_trl.learn.losses",
+    "load_dataset": "fanav_trl.learn.data",
+    "Evaluator": "fanav_trl.evaluate",
+    "distill_demonstrator": "fanav_trl.demonstrator",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'fanav_trl' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + __all__)
