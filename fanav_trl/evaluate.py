@@ -1,0 +1,291 @@
+"""Evaluator: fixed task sets, success / collision / timeout rates in the paper's shape.
+
+``Evaluator(scenarios=["SEnv1", "SEnv2", "SEnv3"], trials=3, tasks=50)`` runs a policy (any
+TensorDictModule reading ``"observation"`` and writing ``"action"``) with its deterministic action
+on every task of every trial of each room, all tasks of a room in one batched
+:class:`~fanav_trl.sim.env.NavEnv` rollout.  Episode outcomes are counted at each robot's first
+``done``; an episode still running after ``max_steps`` is a timeout.
+
+Rates follow the paper's Table III:
+
+* per trial: SR / CR / TR = 100 * (share of its tasks that succeed / collide / time out);
+* per room: mean and *population* std over its trials (94, 92, 96 -> 94.00 +- 1.63);
+* ``Overall``: the mean of the rooms' means, with the mean of the rooms' stds as its +-
+  (BC SR: (93.33 + 84.67 + 68.67) / 3 = 82.22, +- (1.89 + 3.77 + 6.18) / 3 = 3.95).
+
+Example::
+
+    >>> from fanav_trl import Evaluator, PlannerExpert
+    >>> ev = Evaluator(scenarios=["SEnv1"], trials=1, tasks=5)
+    >>> res = ev(PlannerExpert("SEnv1"))  # doctest: +SKIP
+    >>> res.rates["SEnv1"]["SR"]          # doctest: +SKIP
+    (100.0, 0.0)
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+from fanav_trl.sim.scenario import ScenarioError, load_robot, load_scenario
+
+__all__ = ["Evaluator", "EvalResult", "room_rates", "overall", "format_table", "read_table"]
+
+METRICS = ("SR", "CR", "TR")
+
+
+def room_rates(success: np.ndarray, collision: np.ndarray) -> dict[str, tuple[float, float]]:
+    """Rates of one room from boolean outcome arrays of shape ``[trials, tasks]``.
+
+    Returns ``{"SR": (mean, std), "CR": ..., "TR": ...}`` in %, std = population std over trials.
+    """
+    success = np.asarray(success, dtype=bool)
+    collision = np.asarray(collision, dtype=bool)
+    if success.ndim != 2 or success.shape != collision.shape:
+        raise ValueError(f"outcomes must be [trials, tasks] arrays of one shape, got {success.shape}")
+    if np.any(success & collision):
+        raise ValueError("an episode cannot both succeed and collide; check the outcome arrays")
+    timeout = ~(success | collision)
+    out = {}
+    for name, arr in zip(METRICS, (success, collision, timeout)):
+        per_trial = 100.0 * arr.mean(axis=1)
+        out[name] = (float(per_trial.mean()), float(per_trial.std(ddof=0)))
+    return out
+
+
+def overall(rooms: Sequence[dict[str, tuple[float, float]]]) -> dict[str, tuple[float, float]]:
+    """The paper's ``Overall``: mean of the rooms' means, +- mean of the rooms' stds."""
+    if not rooms:
+        raise ValueError("overall() needs at least one room")
+    return {
+        m: (float(np.mean([r[m][0] for r in rooms])), float(np.mean([r[m][1] for r in rooms])))
+        for m in METRICS
+    }
+
+
+@dataclass
+class EvalResult:
+    """Per-episode outcomes and per-room rates of one policy."""
+
+    episodes: dict[str, TensorDict]  # room -> TensorDict [trials, tasks]
+    rates: dict[str, dict[str, tuple[float, float]]]  # room or "Overall" -> metric -> (mean, std)
+    trajectories: dict[str, list[np.ndarray]] = field(default_factory=dict)  # room -> [T_i, 3] poses
+
+    def to_json(self) -> dict:
+        per_episode = {
+            room: {k: td.get(k).tolist() for k in td.keys()} for room, td in self.episodes.items()
+        }
+        return {"rates": self.rates, "episodes": per_episode}
+
+    def save(self, folder: str | Path, name: str = "eval") -> None:
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / f"{name}.json").write_text(json.dumps(self.to_json(), indent=1))
+        with open(folder / f"{name}_rates.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["room", "metric", "mean", "std"])
+            for room, r in self.rates.items():
+                for m in METRICS:
+                    w.writerow([room, m, f"{r[m][0]:.2f}", f"{r[m][1]:.2f}"])
+
+
+class Evaluator:
+    """Evaluate a policy on fixed task sets of one or more rooms.
+
+    Args:
+        scenarios: room names or files; each must hold ``trials`` evaluation trials of at least
+            ``tasks`` tasks (or a validation set of ``trials * tasks`` tasks when
+            ``split="validation"``).
+        trials: number of evaluation trials per room (the paper: 3).
+        tasks: tasks per trial (the paper: 50).
+        robot: robot profile name or file.
+        max_steps: episode step limit (default: the robot profile's, 200).
+        split: ``"trials"`` (the evaluation trials, run once per final policy) or
+            ``"validation"`` (the disjoint validation tasks, for any model selection).
+        keep_trajectories: keep every episode's (x, y, theta) poses for plotting.
+        seed: env seed (the task sets are fixed; the seed only matters for stochastic parts).
+    """
+
+    def __init__(
+        self,
+        scenarios: Iterable[str] = ("SEnv1", "SEnv2", "SEnv3"),
+        trials: int = 3,
+        tasks: int = 50,
+        robot: str = "turtlebot",
+        max_steps: int | None = None,
+        split: str = "trials",
+        keep_trajectories: bool = True,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+    ):
+        if split not in ("trials", "validation"):
+            raise ValueError(f"split must be 'trials' or 'validation', got {split!r}")
+        if trials < 1 or tasks < 1:
+            raise ValueError(f"trials and tasks must be >= 1, got trials={trials}, tasks={tasks}")
+        self.robot = load_robot(robot)
+        self.scenarios = [load_scenario(s) for s in scenarios]
+        self.trials, self.tasks, self.split = trials, tasks, split
+        self.max_steps = int(max_steps or self.robot.max_steps)
+        self.keep_trajectories = keep_trajectories
+        self.seed, self.device = seed, torch.device(device)
+        self._task_lists = {sc.name: self._tasks_of(sc) for sc in self.scenarios}
+
+    def _tasks_of(self, sc) -> list:
+        if self.split == "validation":
+            need = self.trials * self.tasks
+            if len(sc.validation) < need:
+                raise ScenarioError(
+                    f"{sc.path}: validation set has {len(sc.validation)} tasks, the evaluator needs "
+                    f"{need} (trials x tasks); lower trials/tasks"
+                )
+            return list(sc.validation[:need])
+        if len(sc.trials) < self.trials or any(len(t) < self.tasks for t in sc.trials[: self.trials]):
+            raise ScenarioError(
+                f"{sc.path}: has {len(sc.trials)} trials of {[len(t) for t in sc.trials]} tasks, the "
+                f"evaluator needs {self.trials} x {self.tasks}; lower trials/tasks"
+            )
+        return [t for trial in sc.trials[: self.trials] for t in trial[: self.tasks]]
+
+    def make_env(self, scenario):
+        from fanav_trl.sim.env import NavEnv
+
+        return NavEnv(
+            scenario=scenario,
+            robot=self.robot,
+            num_envs=len(self._task_lists[scenario.name]),
+            tasks=self._task_lists[scenario.name],
+            seed=self.seed,
+            device=self.device,
+        )
+
+    @torch.no_grad()
+    def run_room(self, policy, scenario, env=None):
+        """Roll ``policy`` out on every task of one room in one batch; returns (episodes, trajs)."""
+        own_env = env is None
+        env = env if env is not None else self.make_env(scenario)
+        try:
+            return self._rollout(policy, env)
+        finally:
+            if own_env:
+                env.close()
+
+    def _rollout(self, policy, env):
+        n = env.batch_size[0]
+        check_observation_layout(policy, env)
+        active = torch.ones(n, dtype=torch.bool)
+        success = torch.zeros(n, dtype=torch.bool)
+        collision = torch.zeros(n, dtype=torch.bool)
+        steps = torch.zeros(n, dtype=torch.int64)
+        path_len = torch.zeros(n, dtype=torch.float64)
+        min_clear = torch.full((n,), math.inf, dtype=torch.float64)
+        radius = self.robot.radius
+        td = env.reset()
+        poses = [td["pose"].double().cpu().numpy()]
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            for _ in range(self.max_steps):
+                td = policy(td)
+                td = env.step(td)
+                nxt = td["next"]
+                done = nxt["done"].reshape(n).cpu()
+                succ = nxt["success"].reshape(n).cpu()
+                coll = nxt["collision"].reshape(n).cpu()
+                new_pose = nxt["pose"].double().cpu()
+                step_len = (new_pose[:, :2] - torch.as_tensor(poses[-1][:, :2])).norm(dim=-1)
+                path_len += torch.where(active, step_len, 0.0)
+                clear = nxt["scan"].double().cpu().amin(-1) - radius
+                min_clear = torch.where(active, torch.minimum(min_clear, clear), min_clear)
+                steps += active.long()
+                success |= active & succ
+                collision |= active & coll & ~succ
+                poses.append(new_pose.numpy())
+                active &= ~done
+                if not active.any():
+                    break
+                td = step_mdp(td)
+        traj_all = np.stack(poses, 0)  # [T+1, n, 3]
+        trajs = [traj_all[: int(steps[i]) + 1, i] for i in range(n)] if self.keep_trajectories else []
+        shape = (self.trials, self.tasks)
+        episodes = TensorDict(
+            {
+                "success": success.reshape(shape),
+                "collision": collision.reshape(shape),
+                "timeout": (~(success | collision)).reshape(shape),
+                "steps": steps.reshape(shape),
+                "path_length": path_len.reshape(shape),
+                "min_clearance": min_clear.reshape(shape),
+            },
+            batch_size=shape,
+        )
+        return episodes, trajs
+
+    def __call__(self, policy) -> EvalResult:
+        episodes, rates, trajectories = {}, {}, {}
+        for sc in self.scenarios:
+            ep, trajs = self.run_room(policy, sc)
+            episodes[sc.name] = ep
+            rates[sc.name] = room_rates(ep["success"].numpy(), ep["collision"].numpy())
+            trajectories[sc.name] = trajs
+        rates["Overall"] = overall([rates[sc.name] for sc in self.scenarios])
+        return EvalResult(episodes=episodes, rates=rates, trajectories=trajectories)
+
+
+def check_observation_layout(policy, env) -> None:
+    """Refuse a policy whose expected observation size differs from the env's, naming both."""
+    expected = getattr(policy, "obs_dim", None)
+    if expected is None:
+        return
+    have = env.observation_spec["observation"].shape[-1]
+    if int(expected) != int(have):
+        raise ValueError(
+            f"policy expects observations of size {expected} but the env gives {have} "
+            f"(lidar_bins={getattr(env, 'lidar_bins', '?')} + 4); evaluate with the env layout the "
+            f"policy was trained on"
+        )
+
+
+# -- tables ----------------------------------------------------------------------------------
+def read_table(path: str | Path) -> dict[str, dict[str, dict[str, tuple[float, float]]]]:
+    """Read a table in the paper's CSV shape: method -> room/Overall -> metric -> (mean, std)."""
+    out: dict = {}
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    if not rows or "method" not in rows[0] or "metric" not in rows[0]:
+        raise ValueError(f"{path}: not a table of the paper's shape (columns method, metric, <room>_mean, ...)")
+    rooms = [c[: -len("_mean")] for c in rows[0] if c.endswith("_mean")]
+    for r in rows:
+        m = out.setdefault(r["method"], {})
+        for room in rooms:
+            m.setdefault(room, {})[r["metric"]] = (float(r[f"{room}_mean"]), float(r[f"{room}_std"]))
+    return out
+
+
+def write_table(path: str | Path, table: dict[str, dict[str, dict[str, tuple[float, float]]]]) -> None:
+    """Write method -> room -> metric -> (mean, std) in the paper's CSV shape."""
+    rooms = list(next(iter(table.values())).keys())
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", "metric"] + [f"{r}_{s}" for r in rooms for s in ("mean", "std")])
+        for method, per_room in table.items():
+            for m in METRICS:
+                w.writerow([method, m] + [f"{per_room[r][m][i]:.2f}" for r in rooms for i in (0, 1)])
+
+
+def format_table(table: dict[str, dict[str, dict[str, tuple[float, float]]]], title: str = "") -> str:
+    """A Markdown table in the shape of the paper's Table III (rows methods, mean +- std)."""
+    rooms = list(next(iter(table.values())).keys())
+    head = "| method | " + " | ".join(f"{r} {m}" for r in rooms for m in METRICS) + " |"
+    sep = "|---" * (1 + len(rooms) * len(METRICS)) + "|"
+    lines = ([f"**{title}**", ""] if title else []) + [head, sep]
+    for method, per_room in table.items():
+        cells = [f"{per_room[r][m][0]:.2f} ± {per_room[r][m][1]:.2f}" for r in rooms for m in METRICS]
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
