@@ -1,0 +1,137 @@
+"""Top-down pictures of a room with trajectories, outcome markers as in the paper's Fig. 5.
+
+Markers: start = green circle, goal = blue star, success = green dot at the end point, crash =
+red ``x``, timeout = orange square.  Positions are metres in the room frame ``[0, W] x [0, H]``.
+
+Imports :mod:`fanav_trl.sim.scenario` only (no PyBullet, no learner).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Circle, Polygon, Rectangle  # noqa: E402
+
+from fanav_trl.sim.scenario import Scenario  # noqa: E402
+
+__all__ = ["draw_room", "draw_trajectories", "save_room_figure", "OUTCOME_STYLE"]
+
+OBSTACLE_COLOR = "0.35"
+WALL_COLOR = "0.15"
+
+# outcome -> (trajectory colour, end marker, marker colour, label)
+OUTCOME_STYLE = {
+    "success": ("tab:green", "o", "tab:green", "success"),
+    "collision": ("tab:red", "x", "tab:red", "crash"),
+    "timeout": ("tab:orange", "s", "tab:orange", "timeout"),
+}
+_ALIASES = {"crash": "collision", "collided": "collision", "succeeded": "success", "truncated": "timeout"}
+
+
+def _box_corners(x, y, sx, sy, yaw):
+    c, s = math.cos(yaw), math.sin(yaw)
+    loc = np.array([[-sx, -sy], [sx, -sy], [sx, sy], [-sx, sy]]) / 2
+    rot = np.array([[c, -s], [s, c]])
+    return loc @ rot.T + np.array([x, y])
+
+
+def draw_room(ax, scenario: Scenario, *, show_tasks: bool = False, title: str | None = None):
+    """Draw the room's perimeter, interior walls, boxes and cylinders on ``ax`` (equal aspect)."""
+    t = scenario.wall_thickness
+    n_perimeter = 4
+    for i, b in enumerate(scenario.all_boxes()):
+        wall = i < n_perimeter + len(scenario.walls)
+        ax.add_patch(Polygon(_box_corners(b.x, b.y, b.sx, b.sy, b.yaw), closed=True,
+                             facecolor=WALL_COLOR if wall else OBSTACLE_COLOR, edgecolor="none", zorder=2))
+    for c in scenario.cylinders:
+        ax.add_patch(Circle((c.x, c.y), c.r, facecolor=OBSTACLE_COLOR, edgecolor="none", zorder=2))
+    ax.add_patch(Rectangle((0, 0), scenario.width, scenario.height, facecolor="white", edgecolor="none",
+                           zorder=0))
+    if show_tasks:
+        for trial in scenario.trials:
+            for task in trial:
+                ax.plot([task.sx, task.gx], [task.sy, task.gy], color="0.8", lw=0.5, zorder=1)
+    ax.set_xlim(-t - 0.05, scenario.width + t + 0.05)
+    ax.set_ylim(-t - 0.05, scenario.height + t + 0.05)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title if title is not None else scenario.name)
+    return ax
+
+
+def _outcome(o) -> str:
+    key = str(o).lower()
+    key = _ALIASES.get(key, key)
+    if key not in OUTCOME_STYLE:
+        raise ValueError(f"unknown outcome {o!r}; use one of {sorted(OUTCOME_STYLE)} (or 'crash')")
+    return key
+
+
+def draw_trajectories(ax, trajectories: Sequence[np.ndarray], outcomes: Sequence[str] | None = None,
+                      starts: np.ndarray | None = None, goals: np.ndarray | None = None, *,
+                      goal_radius: float | None = None, lw: float = 1.0, alpha: float = 0.85,
+                      legend: bool = True):
+    """Draw paths ``trajectories[i]`` (``(T_i, >=2)`` arrays of x, y [m]) coloured by outcome.
+
+    ``outcomes[i]`` is ``"success"``, ``"collision"`` (or ``"crash"``) or ``"timeout"``; ``starts``
+    and ``goals`` are ``(n, >=2)`` arrays (default: each path's first point / no goal marker).
+    """
+    n = len(trajectories)
+    outcomes = ["success"] * n if outcomes is None else [_outcome(o) for o in outcomes]
+    if len(outcomes) != n:
+        raise ValueError(f"got {n} trajectories but {len(outcomes)} outcomes; pass one outcome per path")
+    used = set()
+    for traj, out in zip(trajectories, outcomes):
+        traj = np.asarray(traj, dtype=float)
+        if traj.ndim != 2 or traj.shape[1] < 2 or len(traj) == 0:
+            raise ValueError(f"a trajectory must be a (T, 2+) array of x, y metres, got shape {traj.shape}")
+        col, mk, mcol, _ = OUTCOME_STYLE[out]
+        ax.plot(traj[:, 0], traj[:, 1], color=col, lw=lw, alpha=alpha, zorder=3)
+        ax.plot(traj[-1, 0], traj[-1, 1], marker=mk, color=mcol, ms=7 if mk == "x" else 5,
+                mew=2 if mk == "x" else 1, ls="none", zorder=5)
+        used.add(out)
+    st = np.asarray(starts, dtype=float) if starts is not None else (
+        np.array([np.asarray(t)[0, :2] for t in trajectories]) if n else np.zeros((0, 2)))
+    if len(st):
+        ax.plot(st[:, 0], st[:, 1], "o", mfc="none", mec="tab:green", ms=7, mew=1.5, ls="none", zorder=4)
+    if goals is not None and len(goals):
+        gl = np.asarray(goals, dtype=float)
+        ax.plot(gl[:, 0], gl[:, 1], "*", color="tab:blue", ms=10, ls="none", zorder=4)
+        if goal_radius:
+            for g in gl:
+                ax.add_patch(Circle((g[0], g[1]), goal_radius, fill=False, ec="tab:blue", lw=0.6, zorder=4))
+    if legend:
+        handles = [plt.Line2D([], [], marker="o", mfc="none", mec="tab:green", ls="none", label="start")]
+        if goals is not None:
+            handles.append(plt.Line2D([], [], marker="*", color="tab:blue", ls="none", label="goal"))
+        for out in ("success", "collision", "timeout"):
+            if out in used:
+                col, mk, mcol, lab = OUTCOME_STYLE[out]
+                handles.append(plt.Line2D([], [], marker=mk, color=mcol, ls="-", lw=1, label=lab))
+        ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.85)
+    return ax
+
+
+def save_room_figure(path: str | os.PathLike, scenario: Scenario, trajectories=None, outcomes=None,
+                     starts=None, goals=None, *, title: str | None = None, show_tasks: bool = False,
+                     goal_radius: float | None = None, size: float = 6.0, dpi: int = 120) -> Path:
+    """Draw the room (and trajectories, if any) and save it to ``path`` (folders are created)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(size, size * scenario.height / scenario.width))
+    draw_room(ax, scenario, show_tasks=show_tasks, title=title)
+    if trajectories is not None:
+        draw_trajectories(ax, trajectories, outcomes, starts, goals, goal_radius=goal_radius)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
