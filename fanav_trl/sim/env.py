@@ -1,0 +1,541 @@
+"""``NavEnv``: a batch of disc robots with a 2-D LiDAR in one room, as a TorchRL ``EnvBase``.
+
+Two layers:
+
+* :class:`NavSim` — the batched simulator in numpy (no torch): kinematics, PyBullet collision
+  (:class:`~fanav_trl.sim.world.World`), LiDAR (:class:`~fanav_trl.sim.lidar.Lidar`), reward,
+  task sampling and observation building.  :class:`fanav_trl.sim.gym.NavGymEnv` uses it directly.
+* :class:`NavEnv` — the TorchRL env (batch size ``[num_envs]``) with specs, partial resets
+  (``"_reset"``), seeding, wrapping the same arrays into a TensorDict.
+
+Kinematics
+----------
+Unicycle, integrated exactly for a constant command over the control period ``dt = 1 / control_hz``
+seconds: ``theta' = theta + w t``; ``x' = x + v/w (sin theta' - sin theta)``,
+``y' = y - v/w (cos theta' - cos theta)`` (straight line when ``|w| < 1e-9``).  Commands are
+clipped to ``[v_min, v_max]`` m/s and ``[-w_max, w_max]`` rad/s; NaN/inf raise ``ValueError``.
+
+Collision, checked at every sub-step: the path of one step is cut into ``ceil(|v| dt / 0.05)``
+sub-steps (each at most ``substep_length`` = 0.05 m long, so a 0.1 m obstacle cannot be tunnelled
+through by a 0.4 m disc).  A robot whose disc has more clearance at the start of the step than the
+arc length it travels cannot touch anything during the step; for it the sub-step checks are
+provably all negative and are skipped (one ``getClosestPoints`` call instead of several).
+Otherwise every sub-step pose is checked; at the first pose in contact, the contact time is
+refined by bisection (to ``substep_length / 2**5`` ~ 1.6 mm of travel) and the robot stops at the
+refined contact pose, its velocity set to zero, with ``collision = True``.
+
+Reward (:class:`RewardConfig`, the paper's): ``success`` (+10) when the goal distance is at most
+``goal_radius`` (0.2 m) after the step, ``collision`` (-10) on contact (collision wins if both
+happen in one step, and then ``success`` is False), otherwise ``progress * (d_t - d_{t+1})``
+(c1 = 2, distances in metres).  Success or collision -> ``terminated``; reaching ``max_steps``
+(profile, 200) without terminating -> ``truncated``.
+
+Observation normalisation (``"observation"``, float32, ``D = lidar_bins + 4``), constants kept as
+attributes of :class:`NavSim` and :class:`NavEnv`:
+
+* ``[0:lidar_bins]``: the 1080 ranges min-pooled into ``lidar_bins`` equal sectors (right to left,
+  i.e. increasing beam angle), ``min(r, obs_range) / obs_range`` with ``obs_range = 5`` m;
+* ``[lidar_bins]``: goal distance ``min(d, goal_range) / goal_range``, ``goal_range = 10`` m;
+* ``[lidar_bins + 1]``: goal angle in the robot frame ``phi / pi``, phi wrapped to (-pi, pi];
+* ``[lidar_bins + 2]``: ``v / v_max`` and ``[lidar_bins + 3]``: ``w / w_max`` (the command applied
+  during the last step, zero after a reset or a collision).
+
+Tasks: ``tasks=None`` samples a random start/goal pair at every reset (start and goal with
+``clearance >= radius + margin`` by the exact distance field and the planner grid, in one free
+component of the grid, at least ``min_task_distance`` metres apart, start heading uniform in
+(-pi, pi]); a sequence of :class:`~fanav_trl.sim.scenario.Task` (one per env), ``"trial:J"`` or
+``"validation"`` pins env ``i`` to task ``i``.  Every random draw comes from one
+``numpy.random.Generator`` seeded by ``seed`` / ``set_seed``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from fanav_trl.sim.lidar import Lidar
+from fanav_trl.sim.scenario import (
+    RobotProfile,
+    Scenario,
+    ScenarioError,
+    Task,
+    load_robot,
+    load_scenario,
+)
+from fanav_trl.sim.world import World, wrap_angle
+
+__all__ = ["NavEnv", "NavSim", "RewardConfig", "OBS_RANGE", "GOAL_RANGE", "obs_dim"]
+
+OBS_RANGE = 5.0
+"""m; LiDAR bins are clipped at this range and divided by it."""
+GOAL_RANGE = 10.0
+"""m; the goal distance is clipped at this value and divided by it."""
+
+
+def obs_dim(lidar_bins: int = 36) -> int:
+    """Size of the ``"observation"`` vector for ``lidar_bins`` bins."""
+    return int(lidar_bins) + 4
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Paper reward: ``success`` / ``collision`` on termination, else ``progress * (d_t - d_{t+1})``."""
+
+    success: float = 10.0
+    collision: float = -10.0
+    progress: float = 2.0  # c1, per metre of progress
+    goal_radius: float = 0.2  # m
+
+    def __post_init__(self):
+        for k in ("success", "collision", "progress", "goal_radius"):
+            v = getattr(self, k)
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"RewardConfig.{k} must be a finite number, got {v!r}")
+        if self.goal_radius <= 0:
+            raise ValueError(f"RewardConfig.goal_radius must be > 0 m, got {self.goal_radius}")
+
+
+def _as_scenario(scenario) -> Scenario:
+    if isinstance(scenario, Scenario):
+        return scenario
+    if isinstance(scenario, (str, os.PathLike)):
+        return load_scenario(scenario)
+    raise TypeError(f"scenario must be a name ('SEnv1'), a path or a Scenario, got {type(scenario).__name__}")
+
+
+def _as_robot(robot) -> RobotProfile:
+    if isinstance(robot, RobotProfile):
+        return robot
+    if isinstance(robot, (str, os.PathLike)):
+        return load_robot(robot)
+    raise TypeError(
+        f"robot must be a name ('turtlebot'), a path or a RobotProfile, got {type(robot).__name__}")
+
+
+def _resolve_tasks(scenario: Scenario, tasks) -> tuple[Task, ...] | None:
+    """``None`` | ``"trial:J"`` | ``"validation"`` | sequence of Task / 5-number lists -> tuple or None."""
+    if tasks is None:
+        return None
+    if isinstance(tasks, str):
+        if tasks == "validation":
+            out = scenario.tasks("validation")
+        elif tasks.startswith("trial:"):
+            try:
+                j = int(tasks.split(":", 1)[1])
+            except ValueError:
+                raise ValueError(f"tasks={tasks!r}: write 'trial:J' with an integer J (0-based)") from None
+            out = scenario.tasks(j)
+        else:
+            raise ValueError(
+                f"tasks={tasks!r} not understood; use None, 'trial:J', 'validation' or a list of Task")
+        if not out:
+            raise ScenarioError(f"{scenario.path}: no tasks for {tasks!r}; generate the task sets first")
+        return tuple(out)
+    if isinstance(tasks, Task):
+        tasks = [tasks]
+    if not isinstance(tasks, Sequence):
+        raise TypeError(
+            f"tasks must be None, 'trial:J', 'validation' or a sequence of Task, got {type(tasks).__name__}")
+    out = []
+    for k, t in enumerate(tasks):
+        if isinstance(t, Task):
+            out.append(t)
+            continue
+        vals = np.asarray(t, dtype=np.float64).reshape(-1)
+        if vals.size != 5 or not np.isfinite(vals).all():
+            raise ValueError(
+                f"tasks[{k}] must be a Task or 5 finite numbers (sx, sy, syaw, gx, gy), got {t!r}")
+        out.append(Task(*vals.tolist()))
+    return tuple(out)
+
+
+class NavSim:
+    """Batched numpy simulator behind :class:`NavEnv` and the gymnasium env (see module docstring).
+
+    Args:
+        scenario: ``"SEnv1"`` | path | :class:`Scenario`.
+        robot: ``"turtlebot"`` | path | :class:`RobotProfile`.
+        num_envs: number of robots (independent episodes, one shared PyBullet world).
+        seed: seed of the numpy generator used for every random draw.
+        reward: :class:`RewardConfig`.
+        lidar_bins: number of min-pooled LiDAR sectors in ``"observation"`` (must divide beams).
+        tasks: ``None`` (random), ``"trial:J"``, ``"validation"`` or a sequence of Task.
+        min_task_distance: m, minimum start-goal distance of random tasks.
+        max_steps: steps before truncation (default: the profile's ``max_steps``).
+        substep_length: m, maximal travel of one collision sub-step.
+        task_margin: m, clearance beyond the radius required of random starts and goals.
+        lidar_threads: ``numThreads`` of ``rayTestBatch``.
+    """
+
+    obs_range = OBS_RANGE
+    goal_range = GOAL_RANGE
+
+    def __init__(self, scenario="SEnv1", robot="turtlebot", num_envs: int = 1, seed: int | None = None,
+                 reward: RewardConfig | None = None, lidar_bins: int = 36, tasks=None,
+                 min_task_distance: float = 3.0, max_steps: int | None = None, substep_length: float = 0.05,
+                 task_margin: float = 0.05, lidar_threads: int = 1):
+        self.scenario = _as_scenario(scenario)
+        self.robot = _as_robot(robot)
+        if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        self.num_envs = n = int(num_envs)
+        self.reward_cfg = reward if reward is not None else RewardConfig()
+        if not isinstance(self.reward_cfg, RewardConfig):
+            raise TypeError(f"reward must be a RewardConfig, got {type(self.reward_cfg).__name__}")
+        beams = self.robot.lidar.beams
+        if not isinstance(lidar_bins, (int, np.integer)) or lidar_bins < 1 or beams % lidar_bins:
+            raise ValueError(
+                f"lidar_bins={lidar_bins!r} must be a positive divisor of the {beams} LiDAR beams")
+        self.lidar_bins = int(lidar_bins)
+        self.max_steps = int(max_steps if max_steps is not None else self.robot.max_steps)
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        if not (substep_length > 0):
+            raise ValueError(f"substep_length must be > 0 m, got {substep_length}")
+        self.substep_length = float(substep_length)
+        self.min_task_distance = float(min_task_distance)
+        self.task_margin = float(task_margin)
+        self.dt = self.robot.dt
+        self.v_scale = float(self.robot.v_max)
+        self.w_scale = float(self.robot.w_max)
+        self.obs_dim = obs_dim(self.lidar_bins)
+
+        self.world = World(self.scenario, self.robot, n)
+        self.lidar = Lidar(self.world, self.robot.lidar, num_threads=lidar_threads)
+        self._rng = np.random.default_rng(seed)
+        self._grid = None
+
+        self.pose = np.zeros((n, 3))  # x [m], y [m], theta [rad]
+        self.goal_xy = np.zeros((n, 2))  # m, world frame
+        self.vel = np.zeros((n, 2))  # v [m/s], w [rad/s]
+        self.steps = np.zeros(n, dtype=np.int64)
+        self.current_tasks: list[Task | None] = [None] * n
+        self._scan = np.full((n, beams), self.robot.lidar.range, dtype=np.float32)
+        self._collision = np.zeros(n, dtype=bool)
+        self._success = np.zeros(n, dtype=bool)
+        self.fixed_tasks: tuple[Task, ...] | None = None
+        self.set_tasks(tasks)
+
+    # -- tasks ---------------------------------------------------------------------------------
+    def set_tasks(self, tasks) -> None:
+        """Pin env ``i`` to ``tasks[i]`` (``"trial:J"``, ``"validation"``, list); ``None``: random tasks."""
+        fixed = _resolve_tasks(self.scenario, tasks)
+        if fixed is not None:
+            if len(fixed) != self.num_envs:
+                raise ValueError(
+                    f"{len(fixed)} tasks given for num_envs={self.num_envs}; build the env with "
+                    f"num_envs={len(fixed)} (env i runs task i)"
+                )
+            self._check_tasks(fixed)
+        self.fixed_tasks = fixed
+
+    def _check_tasks(self, tasks: Sequence[Task]) -> None:
+        sc = self.scenario
+        for k, t in enumerate(tasks):
+            for what, x, y in (("start", t.sx, t.sy), ("goal", t.gx, t.gy)):
+                if not (0.0 < x < sc.width and 0.0 < y < sc.height):
+                    raise ScenarioError(
+                        f"{sc.name}: task {k} {what} ({x:.3f}, {y:.3f}) m lies outside the "
+                        f"{sc.width} x {sc.height} m room; move it inside")
+            if self.world.collides_one(t.sx, t.sy):
+                raise ScenarioError(
+                    f"{sc.name}: task {k} start ({t.sx:.3f}, {t.sy:.3f}) m puts the {self.robot.radius} m "
+                    f"disc into an obstacle; move the start or the obstacle")
+
+    @property
+    def grid(self):
+        """The planner grid (:class:`fanav_trl.sim.grid.Grid`) used for random tasks, built on first use."""
+        if self._grid is None:
+            from fanav_trl.sim.grid import Grid
+
+            self._grid = Grid.from_scenario(self.scenario, self.robot.radius, resolution=0.05,
+                                            margin=self.task_margin)
+        return self._grid
+
+    def sample_task(self, max_tries: int = 200, batch: int = 64) -> Task:
+        """One random task (see module docstring); draws only from the env's generator."""
+        sc, rng, grid = self.scenario, self._rng, self.grid
+        need = self.robot.radius + self.task_margin
+        lo = np.array([0.0, 0.0])
+        hi = np.array([sc.width, sc.height])
+        for _ in range(max_tries):
+            cand = rng.uniform(lo, hi, size=(batch, 2))
+            ok = (sc.signed_distance(cand) >= need) & grid.free_at(cand)
+            starts = cand[ok]
+            goals = rng.uniform(lo, hi, size=(batch, 2))
+            if not len(starts):
+                continue
+            s = starts[0]
+            gok = (sc.signed_distance(goals) >= need) & grid.free_at(goals)
+            gok &= np.hypot(goals[:, 0] - s[0], goals[:, 1] - s[1]) >= self.min_task_distance
+            gs = goals[gok]
+            if not len(gs):
+                continue
+            reach = grid.reachable(np.broadcast_to(s, gs.shape), gs)
+            if reach.any():
+                g = gs[int(np.argmax(reach))]
+                yaw = float(wrap_angle(rng.uniform(-math.pi, math.pi)))
+                return Task(float(s[0]), float(s[1]), yaw, float(g[0]), float(g[1]))
+        raise RuntimeError(
+            f"{sc.name}: found no reachable start/goal pair {self.min_task_distance} m apart in "
+            f"{max_tries * batch} draws; lower min_task_distance"
+        )
+
+    def seed(self, seed: int | None) -> None:
+        """Re-seed the generator behind every random draw (random tasks)."""
+        self._rng = np.random.default_rng(seed)
+
+    # -- observations -------------------------------------------------------------------------
+    def _goal_polar(self, pose: np.ndarray, goal_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        dx = goal_xy[:, 0] - pose[:, 0]
+        dy = goal_xy[:, 1] - pose[:, 1]
+        return np.hypot(dx, dy), wrap_angle(np.arctan2(dy, dx) - pose[:, 2])
+
+    def _observe(self, scan: np.ndarray) -> dict[str, np.ndarray]:
+        n, b = self.num_envs, self.lidar_bins
+        d, phi = self._goal_polar(self.pose, self.goal_xy)
+        obs = np.empty((n, b + 4), dtype=np.float32)
+        pooled = scan.reshape(n, b, -1).min(axis=2)
+        np.minimum(pooled, self.obs_range, out=obs[:, :b])
+        obs[:, :b] *= np.float32(1.0 / self.obs_range)
+        obs[:, b] = np.minimum(d, self.goal_range) / self.goal_range
+        obs[:, b + 1] = phi / math.pi
+        obs[:, b + 2] = self.vel[:, 0] / self.v_scale
+        obs[:, b + 3] = self.vel[:, 1] / self.w_scale
+        return {
+            "observation": obs,
+            "scan": scan,
+            "goal": np.stack([d, phi], axis=1).astype(np.float32),
+            "velocity": self.vel.astype(np.float32),
+            "pose": self.pose.astype(np.float32),
+            "collision": self._collision[:, None].copy(),
+            "success": self._success[:, None].copy(),
+        }
+
+    # -- reset / step ---------------------------------------------------------------------------
+    def reset(self, mask: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Reset the envs where ``mask`` (bool ``(N,)``, default all) is True; returns all envs' data."""
+        n = self.num_envs
+        idx = np.arange(n) if mask is None else np.flatnonzero(np.asarray(mask, dtype=bool).reshape(n))
+        pose = self.pose.copy()
+        goal = self.goal_xy.copy()
+        for i in idx.tolist():
+            t = self.fixed_tasks[i] if self.fixed_tasks is not None else self.sample_task()
+            self.current_tasks[i] = t
+            pose[i] = (t.sx, t.sy, float(wrap_angle(t.syaw)))
+            goal[i] = (t.gx, t.gy)
+        self.pose, self.goal_xy = pose, goal
+        vel = self.vel.copy()
+        vel[idx] = 0.0
+        self.vel = vel
+        steps = self.steps.copy()
+        steps[idx] = 0
+        self.steps = steps
+        coll = self._collision.copy()
+        coll[idx] = False
+        succ = self._success.copy()
+        succ[idx] = False
+        self._collision, self._success = coll, succ
+        scan = self._scan.copy()
+        if len(idx):
+            scan[idx] = self.lidar.cast(pose[idx])
+        self._scan = scan
+        out = self._observe(scan)
+        z = np.zeros((n, 1), dtype=bool)
+        out.update(done=z, terminated=z.copy(), truncated=z.copy())
+        return out
+
+    def _integrate(self, pose0: np.ndarray, v: np.ndarray, w: np.ndarray, t) -> np.ndarray:
+        """Exact unicycle pose after ``t`` seconds at constant (v, w); arrays broadcast."""
+        th0 = pose0[..., 2]
+        th = th0 + w * t
+        small = np.abs(w) < 1e-9
+        ws = np.where(small, 1.0, w)
+        s0, c0 = np.sin(th0), np.cos(th0)
+        dx = np.where(small, v * t * c0, v / ws * (np.sin(th) - s0))
+        dy = np.where(small, v * t * s0, -v / ws * (np.cos(th) - c0))
+        return np.stack([pose0[..., 0] + dx, pose0[..., 1] + dy, wrap_angle(th)], axis=-1)
+
+    def _first_contact(self, pose0: np.ndarray, v: float, w: float, travel: float):
+        """Sub-step one robot's motion; returns (stop pose, collided)."""
+        dt, world = self.dt, self.world
+        k_sub = max(1, math.ceil(travel / self.substep_length - 1e-12))
+        ts = dt * np.arange(1, k_sub + 1) / k_sub
+        path = self._integrate(pose0[None], np.float64(v), np.float64(w), ts)
+        t_lo = 0.0
+        for k in range(k_sub):
+            if world.collides_one(path[k, 0], path[k, 1]):
+                t_hi = float(ts[k])
+                hit = path[k]
+                for _ in range(5):  # bisection of the contact time
+                    t_mid = 0.5 * (t_lo + t_hi)
+                    p_mid = self._integrate(pose0, v, w, t_mid)
+                    if world.collides_one(p_mid[0], p_mid[1]):
+                        t_hi, hit = t_mid, p_mid
+                    else:
+                        t_lo = t_mid
+                return hit, True
+            t_lo = float(ts[k])
+        return path[-1], False
+
+    def step(self, action) -> dict[str, np.ndarray]:
+        """Apply ``action (N, 2)`` = (v_cmd [m/s], w_cmd [rad/s]); returns observations, reward, dones."""
+        n, rob, rc = self.num_envs, self.robot, self.reward_cfg
+        a = np.asarray(action, dtype=np.float64)
+        if a.size != 2 * n:
+            raise ValueError(f"action must have shape ({n}, 2) = (v [m/s], w [rad/s]) per env, got {a.shape}")
+        a = a.reshape(n, 2)
+        if not np.isfinite(a).all():
+            bad = int(np.flatnonzero(~np.isfinite(a).all(axis=1))[0])
+            raise ValueError(
+                f"non-finite action {a[bad].tolist()} for env {bad}; policies must output finite "
+                f"(v [m/s], w [rad/s]) (check the actor for NaNs)"
+            )
+        v = np.clip(a[:, 0], rob.v_min, rob.v_max)
+        w = np.clip(a[:, 1], -rob.w_max, rob.w_max)
+        pose0 = self.pose
+        d0, _ = self._goal_polar(pose0, self.goal_xy)
+        new_pose = self._integrate(pose0, v, w, self.dt)
+        travel = np.abs(v) * self.dt  # arc length, m
+        collided = np.zeros(n, dtype=bool)
+        world = self.world
+        for i in np.flatnonzero(travel > 0).tolist():
+            x, y = pose0[i, 0], pose0[i, 1]
+            tr = float(travel[i])
+            if world.clearance_one(x, y, tr + 1e-3) > tr:
+                continue  # more clearance than travel: no sub-step can touch
+            new_pose[i], collided[i] = self._first_contact(pose0[i], float(v[i]), float(w[i]), tr)
+        self.pose = new_pose
+        vel = np.stack([v, w], axis=1)
+        vel[collided] = 0.0
+        self.vel = vel
+        self.steps = self.steps + 1
+        d1, _ = self._goal_polar(new_pose, self.goal_xy)
+        success = (d1 <= rc.goal_radius) & ~collided
+        reward = np.where(collided, rc.collision, np.where(success, rc.success, rc.progress * (d0 - d1)))
+        terminated = success | collided
+        truncated = (self.steps >= self.max_steps) & ~terminated
+        self._collision, self._success = collided, success
+        scan = self.lidar.cast(new_pose)
+        self._scan = scan
+        out = self._observe(scan)
+        out["reward"] = reward.astype(np.float32)[:, None]
+        out["terminated"] = terminated[:, None]
+        out["truncated"] = truncated[:, None]
+        out["done"] = (terminated | truncated)[:, None]
+        return out
+
+    def close(self) -> None:
+        self.world.close()
+
+
+class NavEnv(EnvBase):
+    """Batched navigation env (TorchRL ``EnvBase``, ``batch_size=[num_envs]``); see the module docstring.
+
+    Keys follow :mod:`fanav_trl.keys`.  Attributes ``obs_range`` (5 m), ``goal_range`` (10 m),
+    ``v_scale`` (= v_max, m/s) and ``w_scale`` (= w_max, rad/s) are the observation normalisation
+    constants; ``scenario``, ``robot``, ``world``, ``lidar`` and ``sim`` (:class:`NavSim`) are
+    exposed for planners, evaluators and plots.
+
+    Args: as :class:`NavSim`, plus ``device`` (where the output tensors live).
+    """
+
+    def __init__(self, scenario="SEnv1", robot="turtlebot", num_envs: int = 1, seed: int | None = None,
+                 device="cpu", reward: RewardConfig | None = None, lidar_bins: int = 36, tasks=None,
+                 min_task_distance: float = 3.0, max_steps: int | None = None, **sim_kwargs):
+        sim = NavSim(scenario, robot, num_envs, seed=seed, reward=reward, lidar_bins=lidar_bins, tasks=tasks,
+                     min_task_distance=min_task_distance, max_steps=max_steps, **sim_kwargs)
+        super().__init__(device=device, batch_size=torch.Size([sim.num_envs]))
+        self.sim = sim
+        self.scenario, self.robot = sim.scenario, sim.robot
+        self.world, self.lidar = sim.world, sim.lidar
+        self.lidar_bins = sim.lidar_bins
+        self.obs_range, self.goal_range = sim.obs_range, sim.goal_range
+        self.v_scale, self.w_scale = sim.v_scale, sim.w_scale
+        self.max_steps = sim.max_steps
+        self.num_envs = sim.num_envs
+        self._make_specs()
+        self._cpu = torch.device(self.device).type == "cpu"
+
+    def _make_specs(self) -> None:
+        n, rob, b = self.num_envs, self.robot, self.lidar_bins
+        dev = self.device
+        lo = np.concatenate([np.zeros(b), [0.0, -1.0, rob.v_min / rob.v_max, -1.0]]).astype(np.float32)
+        hi = np.concatenate([np.ones(b), [1.0, 1.0, 1.0, 1.0]]).astype(np.float32)
+        beams, rng_m = rob.lidar.beams, rob.lidar.range
+
+        def flag():
+            return Categorical(n=2, shape=(n, 1), dtype=torch.bool, device=dev)
+
+        self.observation_spec = Composite(
+            observation=Bounded(low=torch.from_numpy(lo).expand(n, b + 4),
+                                high=torch.from_numpy(hi).expand(n, b + 4),
+                                shape=(n, b + 4), dtype=torch.float32, device=dev),
+            scan=Bounded(low=0.0, high=rng_m, shape=(n, beams), dtype=torch.float32, device=dev),
+            goal=Unbounded(shape=(n, 2), dtype=torch.float32, device=dev),
+            velocity=Unbounded(shape=(n, 2), dtype=torch.float32, device=dev),
+            pose=Unbounded(shape=(n, 3), dtype=torch.float32, device=dev),
+            collision=flag(),
+            success=flag(),
+            shape=(n,),
+            device=dev,
+        )
+        alo = torch.tensor([rob.v_min, -rob.w_max], dtype=torch.float32).expand(n, 2)
+        ahi = torch.tensor([rob.v_max, rob.w_max], dtype=torch.float32).expand(n, 2)
+        self.action_spec = Bounded(low=alo, high=ahi, shape=(n, 2), dtype=torch.float32, device=dev)
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(n,), device=dev)
+
+    # -- EnvBase hooks ----------------------------------------------------------------------------
+    def _to_td(self, arrays: dict[str, np.ndarray]) -> TensorDictBase:
+        src = {k: torch.from_numpy(v) for k, v in arrays.items()}
+        td = TensorDict(src, batch_size=self.batch_size)
+        if not self._cpu:
+            td = td.to(self.device)
+        return td
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None
+        if tensordict is not None:
+            r = tensordict.get("_reset", None)
+            if r is not None:
+                mask = r.reshape(self.num_envs).cpu().numpy()
+        return self._to_td(self.sim.reset(mask))
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        if action is None:
+            raise KeyError("NavEnv.step needs an 'action' entry (v [m/s], w [rad/s]) in the input TensorDict")
+        return self._to_td(self.sim.step(action.detach().cpu().numpy()))
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.sim.seed(seed)
+
+    # -- extras -------------------------------------------------------------------------------------
+    def set_tasks(self, tasks) -> None:
+        """See :meth:`NavSim.set_tasks`; takes effect at the next reset."""
+        self.sim.set_tasks(tasks)
+
+    @property
+    def goal_xy(self) -> np.ndarray:
+        """Current goals in the world frame, ``(N, 2)`` metres (a copy)."""
+        return self.sim.goal_xy.copy()
+
+    @property
+    def current_tasks(self) -> list:
+        """Task each env is running (set at its last reset)."""
+        return list(self.sim.current_tasks)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        sim = self.__dict__.get("sim")
+        if sim is not None:
+            sim.close()
+        super().close(raise_if_closed=raise_if_closed)
