@@ -242,6 +242,8 @@ def check_observation_layout(policy, env) -> None:
     """Refuse a policy whose expected observation size differs from the env's, naming both."""
     expected = getattr(policy, "obs_dim", None)
     if expected is None:
+        expected = (getattr(policy, "fanav_config", None) or {}).get("obs_dim")
+    if expected is None:
         return
     have = env.observation_spec["observation"].shape[-1]
     if int(expected) != int(have):
@@ -259,7 +261,7 @@ def read_table(path: str | Path) -> dict[str, dict[str, dict[str, tuple[float, f
     with open(path) as f:
         rows = list(csv.DictReader(f))
     if not rows or "method" not in rows[0] or "metric" not in rows[0]:
-        raise ValueError(f"{path}: not a table of the paper's shape (columns method, metric, <room>_mean, ...)")
+        raise ValueError(f"{path}: not a table of the paper's shape (columns method, metric, <room>_mean...)")
     rooms = [c[: -len("_mean")] for c in rows[0] if c.endswith("_mean")]
     for r in rows:
         m = out.setdefault(r["method"], {})
