@@ -233,6 +233,7 @@ class RatioReplayBuffer:
                     buf.set_rng(torch.Generator(device=_storage_device(buf)).manual_seed(int(seed) + off))
         else:
             self._gen.manual_seed(int(torch.randint(0, 2**62, (1,)).item()))
+        self._exp_buffer, self._col_buffer = exp_buffer, col_buffer
         rho0 = self._rho()
         self._exp = _Source("exp", exp_buffer, batch_size - math.floor(rho0 * batch_size))
         self._col = _Source("col", col_buffer, math.ceil(rho0 * batch_size))
@@ -248,11 +249,11 @@ class RatioReplayBuffer:
 
     @property
     def exp_buffer(self):
-        return self._exp.buffer if hasattr(self, "_exp") else None
+        return self._exp_buffer
 
     @property
     def col_buffer(self):
-        return self._col.buffer if hasattr(self, "_col") else None
+        return self._col_buffer
 
     def col_count(self, batch_size: int | None = None) -> int:
         """Draw the number of col rows for one batch (advances the rounding generator)."""
