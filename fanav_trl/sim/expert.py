@@ -36,11 +36,13 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import step_mdp
 
 from fanav_trl.sim.grid import Grid, sample
 from fanav_trl.sim.scenario import RobotProfile, Scenario, ScenarioError, Task, load_robot, load_scenario
 
-__all__ = ["InjectionConfig", "PlannerExpert", "unicycle_arcs", "rollout_kinematic", "wrap_angle"]
+__all__ = ["InjectionConfig", "PlannerExpert", "unicycle_arcs", "rollout_kinematic", "run_episodes",
+           "wrap_angle"]
 
 
 def wrap_angle(a):
@@ -337,3 +339,43 @@ def rollout_kinematic(expert: PlannerExpert, tasks: list[Task] | tuple[Task, ...
     if record:
         out["paths"] = [np.array(p) for p in paths]
     return out
+
+
+@torch.no_grad()
+def run_episodes(env, policy, max_steps: int | None = None) -> dict:
+    """Run one episode per env of a batched TorchRL env (e.g. ``NavEnv(tasks="trial:0")``).
+
+    Every env starts from ``env.reset()``; an env's episode ends at its first ``done``; finished
+    envs get a zero action until all are done (a zero command moves nothing).  Returns a dict with
+    ``outcome`` (list of "success" / "collision" / "timeout"), ``steps`` (int array) and ``paths``
+    (list of ``(T+1, 3)`` pose arrays, x [m], y [m], theta [rad]).
+    """
+    n = int(env.batch_size[0]) if len(env.batch_size) else 1
+    max_steps = int(max_steps if max_steps is not None else getattr(env, "max_steps", 200))
+    td = env.reset()
+    poses = [td.get("pose").reshape(n, 3).double().cpu().numpy()]
+    active = np.ones(n, bool)
+    outcome = np.array(["timeout"] * n, dtype=object)
+    steps = np.full(n, max_steps)
+    for t in range(max_steps):
+        td = policy(td)
+        act = td.get("action")
+        td.set("action", torch.where(torch.as_tensor(active, device=act.device).reshape(*act.shape[:-1], 1),
+                                     act, torch.zeros_like(act)))
+        td = env.step(td)
+        nxt = td.get("next")
+        done = nxt.get("done").reshape(n).cpu().numpy()
+        succ = nxt.get("success").reshape(n).cpu().numpy()
+        coll = nxt.get("collision").reshape(n).cpu().numpy()
+        poses.append(nxt.get("pose").reshape(n, 3).double().cpu().numpy())
+        ended = active & done
+        outcome[ended & coll] = "collision"
+        outcome[ended & succ & ~coll] = "success"
+        steps[ended] = t + 1
+        active &= ~done
+        if not active.any():
+            break
+        td = step_mdp(td)
+    allp = np.stack(poses, 0)
+    return {"outcome": list(outcome), "steps": steps,
+            "paths": [allp[: int(steps[i]) + 1, i] for i in range(n)]}
