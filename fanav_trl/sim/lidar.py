@@ -8,6 +8,8 @@
   calls (one up to N = 15).
 * ``rayTestBatch`` is always called with keyword arguments and contiguous ``(M, 3)`` float64
   arrays; a ``None`` result raises a clear error instead of propagating garbage.
+* Positions are handed to PyBullet in its units (``world.scale`` per metre, centimetres; see
+  :mod:`fanav_trl.sim.world` for why); hit fractions are unitless.
 * range = ``hitFraction * max_range`` (m); misses report ``hitFraction == 1``, i.e. max range.
 * Robots have no PyBullet bodies (see :mod:`fanav_trl.sim.world`), so a ray can never hit its
   own robot or another robot of the batch.
@@ -36,8 +38,9 @@ class Lidar:
     """Cast the LiDAR of many robots in one world.
 
     Args:
-        world: a :class:`~fanav_trl.sim.world.World` (or anything with ``.client``), or a PyBullet
-            client id (int).
+        world: a :class:`~fanav_trl.sim.world.World` (or anything with ``.client`` and ``.scale``),
+            or a PyBullet client id (int, geometry in metres unless ``scale`` is given).
+        scale: PyBullet units per metre when ``world`` is a bare client id.
         profile: the :class:`LidarProfile` (beams, field of view [rad], range [m], mount [m]).
         num_threads: ``numThreads`` of ``rayTestBatch`` (1 = single-threaded, deterministic cost;
             0 = all cores).
@@ -45,8 +48,11 @@ class Lidar:
     """
 
     def __init__(self, world, profile: LidarProfile, num_threads: int = 1,
-                 max_rays_per_call: int = MAX_RAYS_PER_CALL):
-        self.client = int(world) if isinstance(world, (int, np.integer)) else int(world.client)
+                 max_rays_per_call: int = MAX_RAYS_PER_CALL, scale: float = 1.0):
+        if isinstance(world, (int, np.integer)):
+            self.client, self.scale = int(world), float(scale)
+        else:
+            self.client, self.scale = int(world.client), float(world.scale)
         if not isinstance(profile, LidarProfile):
             raise TypeError(f"Lidar needs a LidarProfile, got {type(profile).__name__}; use robot.lidar")
         if not 1 <= int(max_rays_per_call) <= MAX_RAYS_PER_CALL:
@@ -72,9 +78,10 @@ class Lidar:
         self._n = n
 
     def rays(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Ray start and end points ``(N * beams, 3)`` float64 for ``poses (N, 3)`` (x, y, theta).
+        """Ray start and end points ``(N * beams, 3)`` float64, PyBullet units, for ``poses (N, 3)``.
 
-        The arrays are internal buffers, overwritten by the next call.
+        ``poses`` are (x [m], y [m], theta [rad]).  The arrays are internal buffers, overwritten by
+        the next call.
         """
         poses = np.asarray(poses, dtype=np.float64)
         if poses.ndim != 2 or poses.shape[1] != 3:
@@ -82,9 +89,10 @@ class Lidar:
         n = poses.shape[0]
         if n != self._n:
             self._alloc(n)
-        x, y, th = poses[:, 0], poses[:, 1], poses[:, 2]
+        k = self.scale
+        x, y, th = poses[:, 0] * k, poses[:, 1] * k, poses[:, 2]
         c, s = np.cos(th), np.sin(th)
-        mx, my, mz = self.mount
+        mx, my, mz = self.mount * k
         ox = x + c * mx - s * my
         oy = y + s * mx + c * my
         f, t, ang = self._from, self._to, self._ang
@@ -94,8 +102,8 @@ class Lidar:
         np.add(th[:, None], self.angles[None, :], out=ang)
         np.cos(ang, out=t[:, :, 0])
         np.sin(ang, out=t[:, :, 1])
-        t[:, :, 0] *= self.max_range
-        t[:, :, 1] *= self.max_range
+        t[:, :, 0] *= self.max_range * k
+        t[:, :, 1] *= self.max_range * k
         t[:, :, 0] += ox[:, None]
         t[:, :, 1] += oy[:, None]
         t[:, :, 2] = mz

@@ -16,6 +16,13 @@ Design choices
   (``collisionShapeB`` + ``collisionShapePositionB``).  Hence the robots of a batch can never see
   or hit each other, and no LiDAR ray can hit its own robot (or another one): the only body in
   the world is the obstacle body.  This replaces collision filter groups and is exact.
+* **PyBullet works in centimetres** (``SCALE = 100`` units per metre); the public API is in
+  metres.  Bullet's ray test stops its conservative advancement when it is within an absolute
+  1 mm of a surface (``btGjkConvexCast``, hard-coded) and PyBullet's shapes carry a 1 mm collision
+  margin.  In metre units this made 68 of 64,800 beams of 60 random scans of tests/data/box_room
+  err by more than 2 mm (rays grazing a cylinder or a corner were reported as hits up to 4 m too
+  short); in centimetre units both tolerances shrink to 0.01 mm and the largest range error on the
+  same beams is 0.1 mm.  Ray-casting cost is unchanged.
 * **Collision** = the disc touches an obstacle: ``getClosestPoints(..., distance=0.0)`` is
   non-empty (``getContactPoints`` reports nothing between static bodies, it only reads the
   contact cache of a simulation step, which a kinematic world never runs).  Measured exactness:
@@ -33,10 +40,12 @@ import pybullet as pb
 
 from fanav_trl.sim.scenario import RobotProfile, Scenario
 
-__all__ = ["World", "MAX_COMPOUND_CHILDREN"]
+__all__ = ["World", "MAX_COMPOUND_CHILDREN", "SCALE", "wrap_angle"]
 
 MAX_COMPOUND_CHILDREN = 16
 """PyBullet's limit on the children of one ``createCollisionShapeArray`` compound."""
+SCALE = 100.0
+"""PyBullet length units per metre (the world is built in centimetres, see the module docstring)."""
 
 
 class World:
@@ -53,6 +62,8 @@ class World:
         obstacle_body: unique id of the single obstacle multibody.
         robot_shape: collision shape id of the robot disc (cylinder, axis z).
         robot_z: z (m) of the disc centre used in queries (half its height).
+        scale: PyBullet units per metre (:data:`SCALE`); only :class:`~fanav_trl.sim.lidar.Lidar`
+            needs it.
     """
 
     def __init__(self, scenario: Scenario, robot: RobotProfile, num_robots: int = 1):
@@ -66,6 +77,7 @@ class World:
         self.robot = robot
         self.num_robots = int(num_robots)
         self.client = -1
+        self.scale = SCALE
         self.client = pb.connect(pb.DIRECT)
         if self.client < 0:
             raise RuntimeError("pybullet.connect(DIRECT) failed; too many clients open? close() old worlds")
@@ -77,18 +89,21 @@ class World:
         disc_h = min(0.4, self.height)
         self.robot_z = disc_h / 2
         self.robot_shape = pb.createCollisionShape(
-            pb.GEOM_CYLINDER, radius=float(robot.radius), height=disc_h, physicsClientId=self.client
+            pb.GEOM_CYLINDER, radius=float(robot.radius) * SCALE, height=disc_h * SCALE,
+            physicsClientId=self.client,
         )
 
     # -- construction ------------------------------------------------------------------------
     def _build_obstacles(self) -> int:
-        cid, h = self.client, self.height
-        children = []  # (shape type, half extents, radius, length, position, orientation)
+        cid, h, k = self.client, self.height * SCALE, SCALE
+        children = []  # (shape type, half extents, radius, length, position, orientation), PyBullet units
         for b in self.scenario.all_boxes():
             quat = pb.getQuaternionFromEuler([0.0, 0.0, b.yaw])
-            children.append((pb.GEOM_BOX, [b.sx / 2, b.sy / 2, h / 2], 0.0, 0.0, [b.x, b.y, h / 2], quat))
+            half = [k * b.sx / 2, k * b.sy / 2, h / 2]
+            children.append((pb.GEOM_BOX, half, 0.0, 0.0, [k * b.x, k * b.y, h / 2], quat))
         for c in self.scenario.cylinders:
-            children.append((pb.GEOM_CYLINDER, [0.0] * 3, c.r, h, [c.x, c.y, h / 2], [0.0, 0.0, 0.0, 1.0]))
+            pos = [k * c.x, k * c.y, h / 2]
+            children.append((pb.GEOM_CYLINDER, [0.0] * 3, k * c.r, h, pos, [0.0, 0.0, 0.0, 1.0]))
         self.num_obstacle_shapes = len(children)
         links = []
         for i in range(0, len(children), MAX_COMPOUND_CHILDREN):
@@ -127,12 +142,13 @@ class World:
 
     # -- queries -----------------------------------------------------------------------------
     def _closest(self, x: float, y: float, max_distance: float):
+        """Raw ``getClosestPoints`` of the disc at (x, y) m within ``max_distance`` m (cm inside)."""
         res = pb.getClosestPoints(
             bodyA=self.obstacle_body,
             bodyB=-1,
-            distance=max_distance,
+            distance=max_distance * SCALE,
             collisionShapeB=self.robot_shape,
-            collisionShapePositionB=[x, y, self.robot_z],
+            collisionShapePositionB=[x * SCALE, y * SCALE, self.robot_z * SCALE],
             physicsClientId=self.client,
         )
         if res is None:
@@ -159,7 +175,7 @@ class World:
         res = self._closest(x, y, max_distance)
         if not res:
             return float(max_distance)
-        return float(min(r[8] for r in res))
+        return float(min(r[8] for r in res)) / SCALE
 
     def clearance(self, poses: np.ndarray, max_distance: float = 1.0) -> np.ndarray:
         """Disc-to-obstacle distance (m) at each pose, ``(N,)`` float64, capped at ``max_distance`` m.

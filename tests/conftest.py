@@ -1,0 +1,36 @@
+"""Shared fixtures: the small test rooms of tests/data (known geometry, see their comments)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from fanav_trl.sim.scenario import load_robot, load_scenario
+
+torch.set_num_threads(1)
+
+DATA = Path(__file__).resolve().parent / "data"
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    return DATA
+
+
+@pytest.fixture(scope="session")
+def box_room():
+    """6 x 6 m room: box centre (4, 3) size 1 x 2 m, yawed box, cylinder (2, 4.8) r 0.3 m."""
+    return load_scenario(DATA / "box_room.yaml")
+
+
+@pytest.fixture(scope="session")
+def many_room():
+    """5 x 5 m room with 25 cylinders (r 0.1 m) on a lattice: more shapes than one compound holds."""
+    return load_scenario(DATA / "many_room.yaml")
+
+
+@pytest.fixture(scope="session")
+def turtlebot():
+    return load_robot("turtlebot")
