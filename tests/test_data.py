@@ -174,7 +174,10 @@ def test_splitter_spanning_episode_counts(toy_batches):
     crossing = 0
     for k, b in enumerate(toy_batches):
         for e in sp.add(b):
-            crossing += first_batch[int(e.data["observation"][0, 2])] < k
+            fb = first_batch[int(e.data["observation"][0, 2])]
+            assert e.first_batch == fb
+            crossing += fb < k
+        assert sp.running_started_before(k + 1) == sp.running_episodes
     assert crossing >= 3
     total = sum(len(e) for e in EpisodeSplitter().add(torch.cat(toy_batches, -1)))
     sp2 = EpisodeSplitter()

@@ -141,6 +141,7 @@ class Episode:
     data: TensorDictBase
     regime: int
     source: int  # collector traj id (or stream index) the episode came from
+    first_batch: int = 0  # index (0-based, per splitter) of the batch holding the episode's first row
 
     def __len__(self) -> int:
         return int(self.data.shape[0])
@@ -172,6 +173,8 @@ class EpisodeSplitter:
         self.regime_key = regime_key
         self.extra_keys = tuple(extra_keys)
         self._running: dict[Any, list[TensorDictBase]] = {}
+        self._first: dict[Any, int] = {}
+        self.batches = 0  # batches consumed so far
         self.finished = {o: 0 for o in OUTCOMES}
 
     # -- public --------------------------------------------------------------------------------
@@ -184,9 +187,14 @@ class EpisodeSplitter:
     def running_rows(self) -> int:
         return sum(sum(p.shape[0] for p in parts) for parts in self._running.values())
 
+    def running_started_before(self, batch_index: int) -> int:
+        """Unfinished episodes whose first row came in a batch with index < ``batch_index``."""
+        return sum(1 for k in self._running if self._first[k] < batch_index)
+
     def clear(self) -> None:
         """Forget all unfinished episodes (e.g. when the collector is restarted)."""
         self._running.clear()
+        self._first.clear()
 
     def add(self, batch: TensorDictBase) -> list[Episode]:
         """Consume one collector batch; return the episodes that finished in it, in the order
@@ -205,6 +213,7 @@ class EpisodeSplitter:
         if batch.ndim == 0:
             raise DatasetError("collector batch has no batch dimension; expected [..., T] or [N*T]")
         rows = self._select(batch, keys)
+        self.batches += 1
         has_ids = TRAJ_IDS in keys
         if has_ids:
             ids = batch.get(TRAJ_IDS)
@@ -243,10 +252,19 @@ class EpisodeSplitter:
 
     def _finish(self, key, piece: TensorDictBase, out: list, order: list, t: int, s: int) -> None:
         parts = self._running.pop(key, [])
+        first = self._first.pop(key, self.batches - 1)
         parts.append(piece)
         data = torch.cat(parts, 0) if len(parts) > 1 else parts[0].clone()
-        out.append(self._classify(data, key))
+        ep = self._classify(data, key)
+        ep.first_batch = first
+        out.append(ep)
         order.append((t, s))
+
+    def _keep(self, key, piece: TensorDictBase) -> None:
+        if key not in self._running:
+            self._running[key] = []
+            self._first[key] = self.batches - 1
+        self._running[key].append(piece)
 
     def _classify(self, data: TensorDictBase, source) -> Episode:
         L = data.shape[0]
@@ -312,7 +330,7 @@ class EpisodeSplitter:
                 j = rows_idx[-1]
                 self._finish(tid, piece, out, order, int(tpos[j]), int(spos[j]))
             else:
-                self._running.setdefault(tid, []).append(piece)
+                self._keep(tid, piece)
         return self._ordered(out, order)
 
     def _add_streams(self, streams: TensorDictBase) -> list[Episode]:
@@ -326,7 +344,7 @@ class EpisodeSplitter:
                 self._finish(("stream", s), streams[s, begin:e + 1], out, order, e, s)
                 begin = e + 1
             if begin < streams.shape[1]:
-                self._running.setdefault(("stream", s), []).append(streams[s, begin:])
+                self._keep(("stream", s), streams[s, begin:])
         return self._ordered(out, order)
 
     @staticmethod
