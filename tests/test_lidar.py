@@ -143,3 +143,17 @@ def test_closed_world_and_bad_poses_raise(box_room, turtlebot):
     w.close()
     with pytest.raises(RuntimeError, match="closed"):
         lidar.cast(np.array([[1.0, 1.0, 0.0]]))
+
+
+def test_random_scans_within_half_a_millimetre(box_room, turtlebot, world):
+    """20 random collision-free poses (21,600 beams, grazing ones included): all within 0.5 mm."""
+    rng = np.random.default_rng(7)
+    poses = []
+    while len(poses) < 20:
+        q = rng.uniform(0.0, 6.0, 2)
+        if box_room.signed_distance(q[None])[0] > turtlebot.radius:
+            poses.append((q[0], q[1], rng.uniform(-math.pi, math.pi)))
+    scans = Lidar(world, turtlebot.lidar).cast(np.array(poses))
+    worst = max(np.abs(s - analytic_scan(box_room, p, turtlebot.lidar)[0]).max()
+                for p, s in zip(poses, scans))
+    assert worst < 5e-4, worst

@@ -194,7 +194,7 @@ class World:
 
     def close(self) -> None:
         """Disconnect the PyBullet client (idempotent)."""
-        if self.client >= 0:
+        if getattr(self, "client", -1) >= 0:
             try:
                 if pb.isConnected(physicsClientId=self.client):
                     pb.disconnect(physicsClientId=self.client)
