@@ -33,3 +33,11 @@ def __getattr__(name: str):
 
 def __dir__():
     return sorted(list(globals()) + __all__)
+
+
+try:  # gymnasium ids "fanav/SEnv1-v0".."fanav/SEnv3-v0"; string entry points, so no PyBullet is imported here
+    from fanav_trl.sim.gym import register_envs as _register_envs
+except ImportError:  # gymnasium not installed: TorchRL-only use
+    pass
+else:
+    _register_envs()

@@ -3,10 +3,12 @@
 ``register_envs()`` registers ``"fanav/SEnv1-v0"``, ``"fanav/SEnv2-v0"`` and ``"fanav/SEnv3-v0"``
 with *string* entry points, so registering imports neither PyBullet nor torch::
 
-    import gymnasium, fanav_trl.sim.gym as fg
-    fg.register_envs()
+    import gymnasium, fanav_trl                     # importing fanav_trl registers the ids
     env = gymnasium.make("fanav/SEnv1-v0")          # kwargs of NavGymEnv may be overridden here
     obs, info = env.reset(seed=0)
+    env = gymnasium.make("fanav_trl.sim.gym:fanav/SEnv2-v0")   # or let gymnasium import this module
+
+Importing this module registers the ids too (so the ``"module:id"`` form above works).
 
 Observation: the ``"observation"`` vector of :mod:`fanav_trl.keys` (float32, ``lidar_bins + 4``).
 Action: ``Box([v_min, -w_max], [v_max, w_max])`` (m/s, rad/s); out-of-range actions are clipped,
@@ -108,3 +110,6 @@ def register_envs() -> None:
         if env_id in gymnasium.registry:
             continue
         gymnasium.register(id=env_id, entry_point="fanav_trl.sim.gym:NavGymEnv", kwargs={"scenario": room})
+
+
+register_envs()
