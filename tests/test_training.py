@@ -1,0 +1,207 @@
+"""Training runs: losses go down, V separates crash from success states, exact resume, refusals."""
+
+import json
+
+import pytest
+import torch
+
+from fanav_trl.learn.models import load_actor
+from fanav_trl.learn.training import TrainConfig, _Run, synthetic_rows, train
+
+torch.set_num_threads(1)
+
+TINY = dict(hidden=(32, 32), batch_size=32, progress=False, steps_per_epoch=10, checkpoint_every=2, log_every=10)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return {
+        "exp": synthetic_rows(120, "exp", seed=0),
+        "col": synthetic_rows(30, "col", seed=1, first_episode=1000),
+    }
+
+
+def _fixed_batch(data, n=256):
+    g = torch.Generator().manual_seed(123)
+    exp = data["exp"][torch.randint(0, data["exp"].shape[0], (n - n // 4,), generator=g)]
+    col = data["col"][torch.randint(0, data["col"].shape[0], (n // 4,), generator=g)]
+    return torch.cat([exp, col], 0).exclude("episode", "step")
+
+
+def _loss_with(run, sd, prefix, value_from):
+    """Losses of ``run`` when the ``prefix`` parameters come from ``value_from`` (others from ``sd``)."""
+    mixed = {k: (value_from[k] if k.startswith(prefix) else v) for k, v in sd.items()}
+    run.loss.load_state_dict(mixed)
+
+
+def test_short_iql_ca_run_lowers_losses_and_ranks_collision_states_lower(tmp_path, data):
+    cfg = TrainConfig(
+        method="iql_ca", run_dir=str(tmp_path / "ca"), steps=400, ratio=0.1, hidden=(64, 64), batch_size=64,
+        progress=False, steps_per_epoch=100, checkpoint_every=4, log_every=100,
+    )  # fmt: skip
+    res = train(cfg, data)
+    assert res.step == 400 and len(res.history) == 4
+    first, last = res.history[0], res.history[-1]
+    # logged window means of the Q and actor losses fall
+    assert last["loss_qvalue"] < 0.7 * first["loss_qvalue"]
+    assert last["loss_actor"] < first["loss_actor"] - 0.5
+    # V on collision states ends below V on success states, and below the start
+    assert last["v_col"] < last["v_exp"] - 1.0
+    assert last["v_precrash"] < last["v_exp"] - 1.0
+    assert last["q_crash"] < first["q_crash"]  # moving toward r_c = -10
+    assert last["r_crash"] == pytest.approx(-10.0)
+    assert 0 < last["ess_exp"] <= 1.0 and last["updates_per_s"] > 0
+    # each loss, on one fixed batch and under the final targets, is lower with the trained parameters
+    init = _Run(cfg, data, torch.device("cpu"))
+    init_sd = {k: v.clone() for k, v in init.loss.state_dict().items()}
+    final_sd = torch.load(tmp_path / "ca" / "checkpoints" / "ckpt_00000400.pt", weights_only=True)["loss"]
+    batch = _fixed_batch(data)
+    for prefix, fn in (
+        ("value_network_params", "value_loss"),
+        ("qvalue_network_params", "qvalue_loss"),
+        ("actor_network_params", "actor_loss"),
+    ):
+        _loss_with(init, final_sd, prefix, init_sd)
+        before = getattr(init.loss, fn)(init.prep(batch.clone()))[0].item()
+        init.loss.load_state_dict(final_sd)
+        after = getattr(init.loss, fn)(init.prep(batch.clone()))[0].item()
+        assert after < before, (fn, before, after)
+    # the CSV logger wrote one row per logged step
+    rows = (tmp_path / "ca" / "logs" / "scalars" / "v_col.csv").read_text().split()
+    assert [int(r.split(",")[0]) for r in rows] == [100, 200, 300, 400]
+    actor = load_actor(res.actor_path)
+    assert actor.fanav_config["metadata"]["method"] == "iql_ca"
+
+
+class _Kill(Exception):
+    pass
+
+
+def test_kill_and_resume_equals_uninterrupted(tmp_path, data):
+    base = dict(method="iql_ca", steps=60, ratio=0.1, seed=3, **TINY)
+    a = train(TrainConfig(run_dir=str(tmp_path / "a"), **base), data)
+
+    def kill(step, _):
+        if step == 47:
+            raise _Kill()
+
+    cfg_b = TrainConfig(run_dir=str(tmp_path / "b"), **base)
+    with pytest.raises(_Kill):
+        train(cfg_b, data, callback=kill)
+    assert sorted(p.name for p in (tmp_path / "b" / "checkpoints").iterdir()) == [
+        "ckpt_00000020.pt",
+        "ckpt_00000040.pt",
+    ]
+    b = train(cfg_b, data)
+    assert b.resumed_from == 40 and b.step == 60
+    sd_a = torch.load(tmp_path / "a" / "checkpoints" / "ckpt_00000060.pt", weights_only=True)
+    sd_b = torch.load(tmp_path / "b" / "checkpoints" / "ckpt_00000060.pt", weights_only=True)
+    assert sd_a["loss"].keys() == sd_b["loss"].keys()
+    assert all(torch.equal(sd_a["loss"][k], sd_b["loss"][k]) for k in sd_a["loss"])
+    assert any("target_qvalue" in k for k in sd_a["loss"])
+    ra = torch.load(a.actor_path, weights_only=True)["state_dict"]
+    rb = torch.load(b.actor_path, weights_only=True)["state_dict"]
+    assert all(torch.equal(ra[k], rb[k]) for k in ra)
+    # the logs of the resumed run hold each step once
+    steps = [int(r.split(",")[0]) for r in (tmp_path / "b" / "logs" / "scalars" / "loss_actor.csv").read_text().split()]
+    assert steps == [10, 20, 30, 40, 50, 60]
+    # rerunning a finished run does nothing more
+    assert train(cfg_b, data).step == 60
+
+
+def test_refuses_other_method_or_settings(tmp_path, data):
+    run_dir = str(tmp_path / "r")
+    train(TrainConfig(method="iql_ca", run_dir=run_dir, steps=20, **TINY), data)
+    with pytest.raises(ValueError) as err:
+        train(TrainConfig(method="iql_so", run_dir=run_dir, steps=20, **TINY), data)
+    assert "method" in str(err.value) and "\n" not in str(err.value)
+    with pytest.raises(ValueError) as err:
+        train(TrainConfig(method="iql_ca", run_dir=run_dir, steps=20, expectile=0.9, **TINY), data)
+    assert "expectile" in str(err.value) and "\n" not in str(err.value)
+    # a checkpoint copied under another method's config is refused by the checkpoint itself
+    other = tmp_path / "o"
+    train(TrainConfig(method="iql_so", run_dir=str(other), steps=10, **TINY), data)
+    (other / "checkpoints" / "ckpt_00000020.pt").write_bytes(
+        (tmp_path / "r" / "checkpoints" / "ckpt_00000020.pt").read_bytes()
+    )
+    with pytest.raises(ValueError) as err:
+        train(TrainConfig(method="iql_so", run_dir=str(other), steps=30, **TINY), data)
+    assert "iql_ca checkpoint" in str(err.value)
+    # a longer run of the same settings resumes
+    assert train(TrainConfig(method="iql_ca", run_dir=run_dir, steps=30, **TINY), data).resumed_from == 20
+
+
+def test_non_finite_loss_stops_naming_step_and_checkpoint(tmp_path, data, monkeypatch):
+    cfg = TrainConfig(method="iql_ca", run_dir=str(tmp_path / "n"), steps=60, ratio=0.1, **TINY)
+    poisoned = []
+    orig = _Run.prep
+
+    def prep(self, td):  # from step 26 on, every batch carries NaN rewards
+        td = orig(self, td)
+        if poisoned:
+            td.set(("next", "reward"), td.get(("next", "reward")) * float("nan"))
+        return td
+
+    monkeypatch.setattr(_Run, "prep", prep)
+    with pytest.raises(FloatingPointError) as err:
+        train(cfg, data, callback=lambda step, _: poisoned.append(step) if step == 25 else None)
+    msg = str(err.value)
+    assert "step 26" in msg and "ckpt_00000020.pt" in msg and "loss_qvalue" in msg and "\n" not in msg
+
+
+@pytest.mark.parametrize("method", ["iql_so", "iql_dm", "bc"])
+def test_baselines_run(tmp_path, data, method):
+    res = train(TrainConfig(method=method, run_dir=str(tmp_path / method), steps=20, **TINY), data)
+    keys = set(res.history[-1])
+    if method == "bc":
+        assert "loss_actor" in keys and "loss_qvalue" not in keys
+    else:
+        assert {"loss_actor", "loss_qvalue", "loss_value", "v_exp"} <= keys
+    if method == "iql_dm":
+        natural = 240 / (960 + 240) * 32  # 6.4 col rows per batch at the union's own share
+        assert res.history[-1]["col_rows"] == pytest.approx(natural, abs=1.5)
+    if method == "iql_so":
+        assert res.history[-1]["col_rows"] == 0.0
+    cfg = json.loads((tmp_path / method / "config.json").read_text())
+    assert cfg["method"] == method and cfg["expectile"] == 0.7 and cfg["loss_function"] == "l2"
+
+
+def test_shared_actor_batch_and_crash_oversampling(tmp_path, data):
+    cfg = TrainConfig(method="iql_ca", run_dir=str(tmp_path / "s"), steps=10, actor_batch="shared", ratio=0.1,
+                      crash_oversample=4, **TINY)  # fmt: skip
+    run = _Run(cfg, data, torch.device("cpu"))
+    assert run.actor_rb is None
+    assert run.col_td.shape[0] == 240 + 3 * 30  # 30 crash rows counted 4 times
+    assert train(cfg, data).step == 10
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        ({"method": "cql"}, "method"),
+        ({"ratio": 2.0}, "ratio"),
+        ({"batch_size": 0}, "batch_size"),
+        ({"actor_batch": "both"}, "actor_batch"),
+        ({"action_high": (0.5,)}, "action_high"),
+    ],
+)
+def test_bad_config_one_line_errors(tmp_path, data, kwargs, needle):
+    base = dict(TINY, run_dir=str(tmp_path / "x"), steps=5)
+    base.update(kwargs)
+    with pytest.raises(ValueError) as err:
+        train(TrainConfig(**base), data)
+    assert needle in str(err.value) and "\n" not in str(err.value)
+
+
+def test_bad_data_one_line_errors(tmp_path, data):
+    cfg = TrainConfig(run_dir=str(tmp_path / "d"), steps=5, **TINY)
+    with pytest.raises(ValueError, match="D_col is empty"):
+        train(cfg, {"exp": data["exp"]})
+    fast = data["exp"].clone()
+    fast["action"][0, 0] = 0.9  # 0.9 m/s is outside the robot's 0.5 m/s
+    with pytest.raises(ValueError, match="actions leave"):
+        train(cfg, {"exp": fast, "col": data["col"]})
+    with pytest.raises(ValueError, match="lack"):
+        train(cfg, {"exp": data["exp"].exclude(("next", "reward")), "col": data["col"]})
+    with pytest.raises(ValueError, match="no training data"):
+        train(cfg)
