@@ -35,7 +35,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -208,10 +208,7 @@ def dagger_round(collector: Collector, policy: MixturePolicy, buffer: TensorDict
     try:
         for batch in collector:
             flat = batch.reshape(-1)
-            rows = TensorDict(
-                {"observation": flat["observation"], "expert_action": flat["expert_action"]},
-                batch_size=flat.batch_size,
-            )
+            rows = flat.select("observation", "expert_action", "pose", "goal")
             buffer.extend(rows)
             added += rows.numel()
             teacher_steps += int(flat["teacher_acted"].sum())
