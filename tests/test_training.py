@@ -205,3 +205,35 @@ def test_bad_data_one_line_errors(tmp_path, data):
         train(cfg, {"exp": data["exp"].exclude(("next", "reward")), "col": data["col"]})
     with pytest.raises(ValueError, match="no training data"):
         train(cfg)
+
+
+def test_dataset_folder_and_recipe_end_to_end(tmp_path):
+    """Write a dataset folder with DatasetWriter, then train from its path through recipes/train.py."""
+    import sys
+    from pathlib import Path
+
+    from fanav_trl.learn.data import DatasetWriter, Episode
+
+    ds = tmp_path / "ds"
+    with DatasetWriter(ds, {"robot": "turtlebot"}, capacity={"exp": 320, "col": 80, "timeout": 0}) as w:
+        for outcome, n, seed in (("exp", 40, 0), ("col", 10, 1)):
+            rows = synthetic_rows(n, outcome, seed=seed)
+            for e in range(n):
+                ep = rows[e * 8 : (e + 1) * 8].exclude("episode", "is_exp")
+                ep.set("regime", torch.zeros(8, 1, dtype=torch.int64))
+                w.add(Episode(outcome=outcome, data=ep, regime=0, source=e))
+        w.commit()
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+    import train as recipe
+
+    argv = [f"dataset={ds}", f"run_dir={tmp_path / 'runs'}", "steps=20", "hidden=32,32", "batch_size=32",
+            "steps_per_epoch=10", "log_every=10", "progress=false", "seeds=0,1"]  # fmt: skip
+    results = recipe.main(argv)
+    assert [r.step for r in results] == [20, 20]
+    cfg = json.loads((tmp_path / "runs" / "seed_1" / "config.json").read_text())
+    assert cfg["seed"] == 1 and cfg["dataset"] == str(ds) and cfg["action_high"][0] == pytest.approx(0.5)
+    sd0 = torch.load(results[0].actor_path, weights_only=True)["state_dict"]
+    sd1 = torch.load(results[1].actor_path, weights_only=True)["state_dict"]
+    assert not all(torch.equal(sd0[k], sd1[k]) for k in sd0)  # seeds differ
+    with pytest.raises(SystemExit, match="unknown setting"):
+        recipe.parse_cli(["lr_actor=1e-3"])
