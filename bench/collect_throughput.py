@@ -1,0 +1,81 @@
+"""Collection throughput: env transitions/s with workers=1 (Collector) vs workers=2 (MultiSyncCollector).
+
+Usage::
+
+    python bench/collect_throughput.py                      # PlannerExpert, 8 envs per worker
+    python bench/collect_throughput.py policy=expert num_envs=8 batches=12 warmup=2
+
+Both settings run the same policy (with near-miss injection at ``p_arm``) and the same number of
+envs per worker, through the collectors :mod:`recipes/collect.py` builds.  The first ``warmup``
+batches (process start, imports, grid building, first resets) are excluded from the steady-state
+rate and reported separately.  The speed-up ratio is printed from this one run.  Goal (issue 4):
+workers=2 >= 1.7x workers=1; it needs two otherwise idle cores.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+_spec = importlib.util.spec_from_file_location("collect_recipe", ROOT / "recipes" / "collect.py")
+collect = importlib.util.module_from_spec(_spec)
+sys.modules["collect_recipe"] = collect
+_spec.loader.exec_module(collect)
+
+
+def measure(cfg, batches: int, warmup: int) -> dict:
+    t0 = time.perf_counter()
+    col = collect.build_collector(cfg, segment=0, p_arm=cfg.p_arm)
+    frames, t_start, startup = 0, None, None
+    try:
+        for i, b in enumerate(col):
+            if i < warmup:  # process start, imports, grid building, first resets
+                if i == warmup - 1:
+                    t_start = time.perf_counter()
+                    startup = t_start - t0
+                continue
+            frames += b.numel()
+            if i + 1 >= warmup + batches:
+                break
+    finally:
+        col.shutdown()
+    el = time.perf_counter() - t_start
+    return {"frames": frames, "seconds": el, "fps": frames / el, "startup_s": startup}
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    opts = {"batches": 10, "warmup": 2}
+    rest = []
+    for a in argv:
+        k, _, v = a.partition("=")
+        if k in opts:
+            opts[k] = int(v)
+        else:
+            rest.append(a)
+    torch.set_num_threads(1)
+    base = collect.parse_cli(["policy=expert", "num_envs=8", "frames_per_batch=25", "p_arm=0.2", *rest])
+    collect.resolve_policy(base)
+    print(f"cpu cores visible: {os.cpu_count()}, policy={base.policy}, {base.num_envs} envs per worker, "
+          f"{base.frames_per_batch} steps per env per batch, {opts['batches']} timed batches")
+    res = {}
+    for w in (1, 2):
+        cfg = collect.parse_cli([f"workers={w}"], collect.CollectConfig(**{**vars(base)}))
+        r = measure(cfg, opts["batches"], max(1, opts["warmup"]))
+        res[w] = r
+        print(f"workers={w}: {r['fps']:8.1f} transitions/s ({r['frames']} frames in {r['seconds']:.1f} s; "
+              f"start-up {r['startup_s']:.1f} s)")
+    ratio = res[2]["fps"] / res[1]["fps"]
+    print(f"speed-up workers=2 / workers=1: {ratio:.2f}x (goal >= 1.7x)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
