@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +39,17 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from fanav_trl.sim.scenario import ScenarioError, load_robot, load_scenario
 
-__all__ = ["Evaluator", "EvalResult", "room_rates", "overall", "format_table", "read_table"]
+__all__ = [
+    "Evaluator",
+    "EvalResult",
+    "room_rates",
+    "overall",
+    "format_table",
+    "read_table",
+    "write_table",
+    "check_observation_layout",
+    "outcome_names",
+]
 
 METRICS = ("SR", "CR", "TR")
 
@@ -79,12 +90,19 @@ class EvalResult:
     episodes: dict[str, TensorDict]  # room -> TensorDict [trials, tasks]
     rates: dict[str, dict[str, tuple[float, float]]]  # room or "Overall" -> metric -> (mean, std)
     trajectories: dict[str, list[np.ndarray]] = field(default_factory=dict)  # room -> [T_i, 3] poses
+    tasks: dict[str, list] = field(default_factory=dict)  # room -> Task per episode (trial-major order)
+    seconds: dict[str, float] = field(default_factory=dict)  # room -> wall time of its rollout (s)
+
+    def outcomes(self, room: str) -> list[str]:
+        """``"success"`` / ``"collision"`` / ``"timeout"`` per episode of ``room`` (trial-major order)."""
+        return outcome_names(self.episodes[room])
 
     def to_json(self) -> dict:
         per_episode = {
             room: {k: td.get(k).tolist() for k in td.keys()} for room, td in self.episodes.items()
         }
-        return {"rates": self.rates, "episodes": per_episode}
+        tasks = {room: [t.as_list() for t in ts] for room, ts in self.tasks.items()}
+        return {"rates": self.rates, "episodes": per_episode, "tasks": tasks, "seconds": self.seconds}
 
     def save(self, folder: str | Path, name: str = "eval") -> None:
         folder = Path(folder)
@@ -113,6 +131,11 @@ class Evaluator:
             ``"validation"`` (the disjoint validation tasks, for any model selection).
         keep_trajectories: keep every episode's (x, y, theta) poses for plotting.
         seed: env seed (the task sets are fixed; the seed only matters for stochastic parts).
+        lidar_bins: LiDAR sectors of the env's ``"observation"`` (``D = lidar_bins + 4``); a policy
+            of another size is refused by :func:`check_observation_layout`.
+        skip_finished: after a robot's episode ended, do not run the policy on it, give it the zero
+            command and cast no LiDAR for it (its later data are never read).  This only saves time:
+            the running robots' episodes are bit-identical either way (tested).
     """
 
     def __init__(
@@ -126,6 +149,8 @@ class Evaluator:
         keep_trajectories: bool = True,
         seed: int = 0,
         device: str | torch.device = "cpu",
+        lidar_bins: int = 36,
+        skip_finished: bool = True,
     ):
         if split not in ("trials", "validation"):
             raise ValueError(f"split must be 'trials' or 'validation', got {split!r}")
@@ -137,6 +162,7 @@ class Evaluator:
         self.max_steps = int(max_steps or self.robot.max_steps)
         self.keep_trajectories = keep_trajectories
         self.seed, self.device = seed, torch.device(device)
+        self.lidar_bins, self.skip_finished = int(lidar_bins), bool(skip_finished)
         self._task_lists = {sc.name: self._tasks_of(sc) for sc in self.scenarios}
 
     def _tasks_of(self, sc) -> list:
@@ -165,7 +191,14 @@ class Evaluator:
             tasks=self._task_lists[scenario.name],
             seed=self.seed,
             device=self.device,
+            lidar_bins=self.lidar_bins,
         )
+
+    def tasks_of(self, room: str) -> list:
+        """The tasks the evaluator runs in ``room`` (trial-major: trial 0's tasks, then trial 1's...)."""
+        if room not in self._task_lists:
+            raise KeyError(f"room {room!r} is not one of this evaluator's {list(self._task_lists)}")
+        return list(self._task_lists[room])
 
     @torch.no_grad()
     def run_room(self, policy, scenario, env=None):
@@ -188,29 +221,47 @@ class Evaluator:
         path_len = torch.zeros(n, dtype=torch.float64)
         min_clear = torch.full((n,), math.inf, dtype=torch.float64)
         radius = self.robot.radius
-        td = env.reset()
-        poses = [td["pose"].double().cpu().numpy()]
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            for _ in range(self.max_steps):
-                td = policy(td)
-                td = env.step(td)
-                nxt = td["next"]
-                done = nxt["done"].reshape(n).cpu()
-                succ = nxt["success"].reshape(n).cpu()
-                coll = nxt["collision"].reshape(n).cpu()
-                new_pose = nxt["pose"].double().cpu()
-                step_len = (new_pose[:, :2] - torch.as_tensor(poses[-1][:, :2])).norm(dim=-1)
-                path_len += torch.where(active, step_len, 0.0)
-                clear = nxt["scan"].double().cpu().amin(-1) - radius
-                min_clear = torch.where(active, torch.minimum(min_clear, clear), min_clear)
-                steps += active.long()
-                success |= active & succ
-                collision |= active & coll & ~succ
-                poses.append(new_pose.numpy())
-                active &= ~done
-                if not active.any():
-                    break
-                td = step_mdp(td)
+        sim = getattr(env, "sim", None)
+        masked = _ActiveLidar(sim.lidar, n) if (self.skip_finished and sim is not None) else None
+        if masked is not None:
+            sim.lidar = masked
+        try:
+            td = env.reset()
+            poses = [td["pose"].double().cpu().numpy()]
+            with set_exploration_type(ExplorationType.DETERMINISTIC):
+                for _ in range(self.max_steps):
+                    if self.skip_finished and not bool(active.all()):
+                        idx = active.nonzero().squeeze(-1).to(td.device)
+                        sub = policy(td[idx])
+                        act = sub["action"]
+                        full = torch.zeros((n, *act.shape[1:]), dtype=act.dtype, device=act.device)
+                        full[idx] = act
+                        td.set("action", full)
+                    else:
+                        td = policy(td)
+                    if masked is not None:
+                        masked.active = active.numpy().copy()
+                    td = env.step(td)
+                    nxt = td["next"]
+                    done = nxt["done"].reshape(n).cpu()
+                    succ = nxt["success"].reshape(n).cpu()
+                    coll = nxt["collision"].reshape(n).cpu()
+                    new_pose = nxt["pose"].double().cpu()
+                    step_len = (new_pose[:, :2] - torch.as_tensor(poses[-1][:, :2])).norm(dim=-1)
+                    path_len += torch.where(active, step_len, 0.0)
+                    clear = nxt["scan"].double().cpu().amin(-1) - radius
+                    min_clear = torch.where(active, torch.minimum(min_clear, clear), min_clear)
+                    steps += active.long()
+                    success |= active & succ
+                    collision |= active & coll & ~succ
+                    poses.append(new_pose.numpy())
+                    active &= ~done
+                    if not active.any():
+                        break
+                    td = step_mdp(td)
+        finally:
+            if masked is not None:
+                sim.lidar = masked.lidar
         traj_all = np.stack(poses, 0)  # [T+1, n, 3]
         trajs = [traj_all[: int(steps[i]) + 1, i] for i in range(n)] if self.keep_trajectories else []
         shape = (self.trials, self.tasks)
@@ -228,14 +279,53 @@ class Evaluator:
         return episodes, trajs
 
     def __call__(self, policy) -> EvalResult:
-        episodes, rates, trajectories = {}, {}, {}
+        episodes, rates, trajectories, tasks, seconds = {}, {}, {}, {}, {}
         for sc in self.scenarios:
+            t0 = time.perf_counter()
             ep, trajs = self.run_room(policy, sc)
+            seconds[sc.name] = time.perf_counter() - t0
             episodes[sc.name] = ep
             rates[sc.name] = room_rates(ep["success"].numpy(), ep["collision"].numpy())
             trajectories[sc.name] = trajs
+            tasks[sc.name] = self.tasks_of(sc.name)
         rates["Overall"] = overall([rates[sc.name] for sc in self.scenarios])
-        return EvalResult(episodes=episodes, rates=rates, trajectories=trajectories)
+        return EvalResult(episodes=episodes, rates=rates, trajectories=trajectories, tasks=tasks,
+                          seconds=seconds)
+
+
+class _ActiveLidar:
+    """Stand-in for an env's :class:`~fanav_trl.sim.lidar.Lidar` that casts rays only for the robots
+    marked ``active`` (bool ``(n,)``) and repeats the last scan of the others.  The evaluator swaps
+    it in for one rollout: a finished robot's scan is never read, and rays are the dominant cost
+    (1080 per robot and step)."""
+
+    def __init__(self, lidar, n: int):
+        self.lidar, self.n = lidar, int(n)
+        self.active: np.ndarray | None = None
+        self._last: np.ndarray | None = None
+
+    def __getattr__(self, name):  # everything else (beams, angles, ...) is the real LiDAR's
+        return getattr(self.lidar, name)
+
+    def cast(self, poses: np.ndarray) -> np.ndarray:
+        poses = np.asarray(poses)
+        if poses.shape[0] != self.n or self.active is None or self._last is None or self.active.all():
+            out = self.lidar.cast(poses)
+        else:
+            out = self._last.copy()
+            idx = np.flatnonzero(self.active)
+            if idx.size:
+                out[idx] = self.lidar.cast(poses[idx])
+        if poses.shape[0] == self.n:
+            self._last = out
+        return out
+
+
+def outcome_names(episodes: TensorDict) -> list[str]:
+    """Per-episode outcome strings from an evaluator episode TensorDict (flattened, trial-major)."""
+    s = episodes["success"].reshape(-1).numpy()
+    c = episodes["collision"].reshape(-1).numpy()
+    return ["success" if a else "collision" if b else "timeout" for a, b in zip(s, c)]
 
 
 def check_observation_layout(policy, env) -> None:
