@@ -237,3 +237,16 @@ def test_dataset_folder_and_recipe_end_to_end(tmp_path):
     assert not all(torch.equal(sd0[k], sd1[k]) for k in sd0)  # seeds differ
     with pytest.raises(SystemExit, match="unknown setting"):
         recipe.parse_cli(["lr_actor=1e-3"])
+
+
+def test_learn_wing_does_not_import_the_simulator():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; import fanav_trl.learn.training, fanav_trl.learn.buffers, fanav_trl.learn.losses; "
+        "bad = [m for m in sys.modules if m == 'pybullet' or m.startswith(('fanav_trl.sim.world', "
+        "'fanav_trl.sim.env', 'fanav_trl.sim.lidar'))]; print(bad); assert not bad"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr

@@ -542,6 +542,12 @@ def _make_logger(cfg: TrainConfig, run_dir: Path):
     if cfg.logger == "none":
         return None
     if cfg.logger == "tensorboard":
+        try:
+            import tensorboard  # noqa: F401
+        except ImportError:
+            raise ValueError(
+                "logger='tensorboard' needs the tensorboard package; pip install tensorboard or use logger=csv"
+            ) from None
         from torchrl.record.loggers.tensorboard import TensorboardLogger
 
         return TensorboardLogger(exp_name="logs", log_dir=str(run_dir))
