@@ -38,7 +38,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import step_mdp
 
-from fanav_trl.sim.grid import Grid, sample
+from fanav_trl.sim.grid import Grid
 from fanav_trl.sim.scenario import RobotProfile, Scenario, ScenarioError, Task, load_robot, load_scenario
 
 __all__ = ["InjectionConfig", "PlannerExpert", "unicycle_arcs", "rollout_kinematic", "run_episodes",
@@ -64,6 +64,24 @@ def unicycle_arcs(x, y, th, v, w, t):
     sx = np.where(small, v * t * np.cos(th + wt / 2), v / w_safe * (np.sin(th + wt) - np.sin(th)))
     sy = np.where(small, v * t * np.sin(th + wt / 2), -v / w_safe * (np.cos(th + wt) - np.cos(th)))
     return x + sx, y + sy, th + wt
+
+
+def _bilinear_channels(fields: tuple[np.ndarray, ...], shape: tuple[int, int], xy: np.ndarray,
+                       res: float) -> list[np.ndarray]:
+    """Bilinear values of finite cell-centred fields (flattened ``[ix * ny + iy]``) at ``xy[..., 2]`` (m).
+
+    The corner indices and weights are computed once for all fields; points are clamped to the grid.
+    """
+    nx, ny = shape
+    fx = np.clip(xy[..., 0] / res - 0.5, 0.0, nx - 1.0)
+    fy = np.clip(xy[..., 1] / res - 0.5, 0.0, ny - 1.0)
+    x0 = np.minimum(fx.astype(np.int64), nx - 2)
+    y0 = np.minimum(fy.astype(np.int64), ny - 2)
+    tx, ty = fx - x0, fy - y0
+    i00 = x0 * ny + y0
+    w00, w10, w01, w11 = (1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty
+    return [f.take(i00) * w00 + f.take(i00 + ny) * w10 + f.take(i00 + 1) * w01 + f.take(i00 + ny + 1) * w11
+            for f in fields]
 
 
 @dataclass(frozen=True)
@@ -130,6 +148,7 @@ class PlannerExpert(TensorDictModuleBase):
                              f"n_v={n_v}, n_w={n_w}, substeps={substeps}, horizon={horizon}")
         self.grid = grid if grid is not None else Grid.from_scenario(
             self.scenario, self.robot.radius, resolution=resolution, margin=margin)
+        self._sdf_flat = np.ascontiguousarray(self.grid.sdf).ravel()
         self.safety = float(safety)
         self.heading_weight = float(heading_weight)
         self.clearance_weight = float(clearance_weight)
@@ -164,7 +183,7 @@ class PlannerExpert(TensorDictModuleBase):
             ctg = self.grid.cost_to_go_filled(goal_xy)
             fin = np.where(np.isfinite(ctg), ctg, np.nanmax(np.where(np.isfinite(ctg), ctg, np.nan)) + 10.0)
             gx, gy = np.gradient(fin, self.grid.resolution)
-            f = (fin, -gx, -gy)
+            f = (fin.ravel(), -gx.ravel(), -gy.ravel())  # cost-to-go (m), descent direction; flat
             if len(self._fields) > 256:
                 self._fields.clear()
             self._fields[key] = f
@@ -190,7 +209,7 @@ class PlannerExpert(TensorDictModuleBase):
         w = cmd[None, :, 1, None]
         px, py, pth = unicycle_arcs(x, y, th, v, w, self.times[None, None, :])  # (N, C, K)
         pts = np.stack([px, py], -1)
-        clear = self.grid.clearance(pts)  # (N, C, K) m
+        clear = _bilinear_channels((self._sdf_flat,), self.grid.shape, pts, self.grid.resolution)[0]  # m
         bound = self.robot.radius + self.safety
         unsafe = clear < bound
         first_bad = unsafe[..., : self.n_first].any(-1)  # (N, C)
@@ -198,14 +217,10 @@ class PlannerExpert(TensorDictModuleBase):
         k_stop = np.where(unsafe.any(-1), unsafe.argmax(-1), K)
         usable = np.arange(K)[None, None, :] < k_stop[..., None]
         truncated = k_stop < K
-        ctg = np.empty((n, C, K))
-        hx = np.empty((n, C, K))
-        hy = np.empty((n, C, K))
+        ctg, hx, hy = np.empty((n, C, K)), np.empty((n, C, K)), np.empty((n, C, K))
         for i in range(n):
-            fin, gx, gy = self._field(goal_xy[i])
-            ctg[i] = sample(fin, pts[i], self.grid.resolution)
-            hx[i] = sample(gx, pts[i], self.grid.resolution)
-            hy[i] = sample(gy, pts[i], self.grid.resolution)
+            ctg[i], hx[i], hy[i] = _bilinear_channels(self._field(goal_xy[i]), self.grid.shape, pts[i],
+                                                      self.grid.resolution)
         # near the goal, aim straight at it (the field's cells are coarser than the goal radius)
         dgx = goal_xy[:, 0, None, None] - px
         dgy = goal_xy[:, 1, None, None] - py
@@ -241,9 +256,9 @@ class PlannerExpert(TensorDictModuleBase):
         stuck = ~np.isfinite(score[np.arange(n), choice])
         if stuck.any():
             for i in np.flatnonzero(stuck):
-                fin, gx, gy = self._field(goal_xy[i])
-                d = math.atan2(float(sample(gy, pose[i, :2], self.grid.resolution)),
-                               float(sample(gx, pose[i, :2], self.grid.resolution)))
+                _, fx, fy = _bilinear_channels(self._field(goal_xy[i]), self.grid.shape, pose[i, :2],
+                                               self.grid.resolution)
+                d = math.atan2(float(fy), float(fx))
                 err = float(wrap_angle(d - pose[i, 2]))
                 act[i] = (self.robot.v_min, math.copysign(self.robot.w_max, err if err != 0 else 1.0))
         return act
@@ -279,6 +294,9 @@ class PlannerExpert(TensorDictModuleBase):
         ang = pose[:, 2] + goal[:, 1]
         goal_xy = pose[:, :2] + goal[:, :1] * np.stack([np.cos(ang), np.sin(ang)], -1)
         act = self.plan(pose, goal_xy)
+        is_init = tensordict.get("is_init", None)  # InitTracker: a new episode forgets running bursts
+        if is_init is not None and self._burst_left is not None and self._burst_left.shape[0] == act.shape[0]:
+            self._burst_left[is_init.reshape(-1).cpu().numpy()] = 0
         act, inj = self._inject(act)
         dtype = pose_t.dtype if pose_t.dtype.is_floating_point else torch.float32
         tensordict.set("action", torch.as_tensor(act, dtype=dtype, device=pose_t.device).reshape(*bshape, 2))
