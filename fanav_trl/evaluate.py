@@ -381,3 +381,61 @@ def format_table(table: dict[str, dict[str, dict[str, tuple[float, float]]]], ti
         cells = [f"{per_room[r][m][0]:.2f} ± {per_room[r][m][1]:.2f}" for r in rooms for m in METRICS]
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+# -- checkpoints -----------------------------------------------------------------------------
+def find_checkpoints(path: str | Path) -> list[Path]:
+    """Actor files named by ``path``: a ``.pt`` file itself, or a run folder's final actors.
+
+    A run folder holds ``actor.pt`` (one seed) and/or ``seed_*/actor.pt`` (several seeds, sorted by
+    seed number).  An empty folder, a missing path or a non-``.pt`` file is refused with a hint.
+    """
+    path = Path(path)
+    if path.is_file():
+        if path.suffix != ".pt":
+            raise ValueError(f"{path} is not an actor checkpoint (.pt); pass actor.pt or a run folder")
+        return [path]
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist; pass an actor .pt file or a run folder")
+    found = [path / "actor.pt"] if (path / "actor.pt").is_file() else []
+
+    def seed_no(p: Path) -> tuple[int, str]:
+        tail = p.parent.name.split("_", 1)[-1]
+        return (int(tail), "") if tail.isdigit() else (1 << 30, p.parent.name)
+
+    found += sorted((p for p in path.glob("seed_*/actor.pt") if p.is_file()), key=seed_no)
+    if not found:
+        raise FileNotFoundError(
+            f"run folder {path} holds no actor.pt nor seed_*/actor.pt; train it first (recipes/train.py) "
+            f"or pass a checkpoint file"
+        )
+    return found
+
+
+def load_policy(path: str | Path):
+    """Load an actor checkpoint (``torch.load(weights_only=True)``) in eval mode."""
+    from fanav_trl.learn.models import load_actor
+
+    actor = load_actor(path)
+    actor.eval()
+    return actor
+
+
+def _evaluate_file(path: str, kwargs: dict) -> EvalResult:
+    torch.set_num_threads(1)
+    return Evaluator(**kwargs)(load_policy(path))
+
+
+def evaluate_checkpoints(paths: Sequence[str | Path], *, workers: int = 1, **evaluator_kwargs) -> list[EvalResult]:
+    """Evaluate several actor files with one :class:`Evaluator` setting each; ``workers > 1`` runs
+    them in that many spawned processes (worth it only when that many CPU cores are idle)."""
+    paths = [str(p) for p in paths]
+    if workers < 1:
+        raise ValueError(f"workers={workers} must be >= 1")
+    if workers == 1 or len(paths) < 2:
+        return [_evaluate_file(p, evaluator_kwargs) for p in paths]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=min(workers, len(paths)), mp_context=mp.get_context("spawn")) as pool:
+        return list(pool.map(_evaluate_file, paths, [evaluator_kwargs] * len(paths)))

@@ -135,3 +135,42 @@ def save_room_figure(path: str | os.PathLike, scenario: Scenario, trajectories=N
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
+
+
+def save_method_panels(path: str | os.PathLike, scenario: Scenario, panels: dict, *, title: str | None = None,
+                       goal_radius: float | None = 0.2, panel_size: float = 4.2, dpi: int = 120,
+                       cols: int | None = None) -> Path:
+    """The paper's Fig. 5: one panel per method in one room, every task's trajectory with markers.
+
+    ``panels`` maps a panel title (e.g. the method name) to a mapping with ``trajectories`` (list of
+    ``(T_i, >=2)`` x, y [m] arrays), ``outcomes`` (one of success / collision / timeout per path),
+    and optional ``starts`` / ``goals`` (``(n, 2)`` m) and ``subtitle`` (e.g. its SR / CR / TR).
+    Only the first panel carries the legend.  Returns the written path.
+    """
+    if not panels:
+        raise ValueError("save_method_panels needs at least one panel (method -> trajectories, outcomes)")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    k = len(panels)
+    cols = int(cols or min(k, 4))
+    rows = math.ceil(k / cols)
+    aspect = scenario.height / scenario.width
+    fig, axes = plt.subplots(rows, cols, figsize=(panel_size * cols, panel_size * aspect * rows + 0.4),
+                             squeeze=False)
+    for i, (name, p) in enumerate(panels.items()):
+        ax = axes[i // cols][i % cols]
+        sub = p.get("subtitle")
+        draw_room(ax, scenario, title=f"{name}\n{sub}" if sub else str(name))
+        draw_trajectories(ax, p["trajectories"], p.get("outcomes"), p.get("starts"), p.get("goals"),
+                          goal_radius=goal_radius, lw=0.8, alpha=0.8, legend=(i == 0))
+    for j in range(k, rows * cols):
+        axes[j // cols][j % cols].axis("off")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
+__all__ += ["save_method_panels"]
