@@ -103,6 +103,11 @@ def test_injection_replaces_actions_reproducibly_and_within_limits():
     flags = np.stack([ex(_td(pose, goal))["injected"].numpy()[:, 0] for _ in range(3)])
     assert 0.25 < flags[0].mean() < 0.75
     assert (flags[1] >= flags[0]).all() and (flags[2] >= flags[0]).all()  # a started burst lasts 3 steps
+    # hold=True: one random command per burst, held for the burst's 4 steps
+    ex = PlannerExpert(sc, ROBOT, injection=InjectionConfig(burst_prob=1.0, burst_len=(4, 4), hold=True), seed=2)
+    held = np.stack([ex(_td(pose, goal))["action"].numpy() for _ in range(4)])
+    np.testing.assert_array_equal(held[1:], np.broadcast_to(held[0], held[1:].shape))
+    assert np.std(held[0, :, 1]) > 0.5
     with pytest.raises(ValueError, match="p_random"):
         InjectionConfig(p_random=1.5)
     with pytest.raises(ValueError, match="burst_len"):

@@ -88,11 +88,14 @@ def _bilinear_channels(fields: tuple[np.ndarray, ...], shape: tuple[int, int], x
 class InjectionConfig:
     """Failure injection: ``p_random`` (per step) replaces the expert's action by a uniform random
     one; ``burst_prob`` (per step) starts a burst of ``burst_len = (lo, hi)`` steps (inclusive) of
-    random actions."""
+    random actions: a fresh one every step, or with ``hold=True`` one random command drawn at the
+    burst's start and held to its end (a sustained wrong arc, which ends in a crash far more often).
+    """
 
     p_random: float = 0.0
     burst_prob: float = 0.0
     burst_len: tuple[int, int] = (3, 10)
+    hold: bool = False
 
     def __post_init__(self):
         for name in ("p_random", "burst_prob"):
@@ -271,6 +274,7 @@ class PlannerExpert(TensorDictModuleBase):
             return act, inj
         if self._burst_left is None or self._burst_left.shape[0] != n:
             self._burst_left = np.zeros(n, np.int64)
+            self._burst_action = np.zeros((n, 2))
         lo, hi = int(cfg.burst_len[0]), int(cfg.burst_len[1])
         u_burst = self._rng.random(n)
         u_rand = self._rng.random(n)
@@ -279,10 +283,12 @@ class PlannerExpert(TensorDictModuleBase):
                         self._rng.uniform(-self.robot.w_max, self.robot.w_max, n)], -1)
         start = (self._burst_left == 0) & (u_burst < cfg.burst_prob)
         self._burst_left = np.where(start, lengths, self._burst_left)
+        self._burst_action = np.where(start[:, None], rnd, self._burst_action)
         in_burst = self._burst_left > 0
         inj = in_burst | (u_rand < cfg.p_random)
         self._burst_left = np.maximum(self._burst_left - in_burst, 0)
-        act = np.where(inj[:, None], rnd, act)
+        burst_act = self._burst_action if cfg.hold else rnd
+        act = np.where(in_burst[:, None], burst_act, np.where(inj[:, None], rnd, act))
         return act, inj
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
