@@ -257,7 +257,7 @@ class _Run:
         col = _select_rows(col_raw, "col", keep_ids=True)
         if exp is None:
             raise ValueError("D_exp is empty; every method needs successful demonstrations")
-        if cfg.method in ("iql_ca", "iql_dm") and col is None and cfg.ratio != 0:
+        if col is None and (cfg.method == "iql_dm" or (cfg.method == "iql_ca" and cfg.ratio != 0)):
             raise ValueError(f"method {cfg.method} needs collision episodes but D_col is empty; use method=iql_so")
         obs_dim = exp.get(OBSERVATION).shape[-1]
         act_dim = exp.get(ACTION).shape[-1]
