@@ -30,6 +30,7 @@ fast task checks without PyBullet; :class:`~fanav_trl.sim.env.NavEnv` is the rea
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -174,22 +175,26 @@ class PlannerExpert(TensorDictModuleBase):
         t_rest = dt + time_step * np.arange(1, n_rest + 1)
         self.times = np.concatenate([t_first, t_rest])  # (K,) seconds
         self.n_first = substeps
-        self._fields: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._fields: OrderedDict[tuple[int, int], tuple[np.ndarray, ...]] = OrderedDict()
         self._rng = np.random.default_rng(seed)
         self._burst_left: np.ndarray | None = None
 
     # -- fields ---------------------------------------------------------------------------
-    def _field(self, goal_xy: np.ndarray):
+    def _field(self, goal_xy: np.ndarray, capacity: int = 64):
+        """(cost-to-go, descent x, descent y) of a goal, flattened float32; LRU cache by goal cell."""
         key = tuple(int(v) for v in self.grid.cell_of(goal_xy))
         f = self._fields.get(key)
-        if f is None:
-            ctg = self.grid.cost_to_go_filled(goal_xy)
-            fin = np.where(np.isfinite(ctg), ctg, np.nanmax(np.where(np.isfinite(ctg), ctg, np.nan)) + 10.0)
-            gx, gy = np.gradient(fin, self.grid.resolution)
-            f = (fin.ravel(), -gx.ravel(), -gy.ravel())  # cost-to-go (m), descent direction; flat
-            if len(self._fields) > 256:
-                self._fields.clear()
-            self._fields[key] = f
+        if f is not None:
+            self._fields.move_to_end(key)
+            return f
+        ctg = self.grid.cost_to_go_filled(goal_xy)
+        finite = np.isfinite(ctg)
+        fin = np.where(finite, ctg, (ctg[finite].max() if finite.any() else 0.0) + 10.0)
+        gx, gy = np.gradient(fin, self.grid.resolution)
+        f = tuple(np.ascontiguousarray(a, dtype=np.float32).ravel() for a in (fin, -gx, -gy))
+        self._fields[key] = f
+        while len(self._fields) > capacity:
+            self._fields.popitem(last=False)
         return f
 
     def set_seed(self, seed: int) -> None:
@@ -221,8 +226,9 @@ class PlannerExpert(TensorDictModuleBase):
         usable = np.arange(K)[None, None, :] < k_stop[..., None]
         truncated = k_stop < K
         ctg, hx, hy = np.empty((n, C, K)), np.empty((n, C, K)), np.empty((n, C, K))
+        cap = max(64, 2 * n)  # every robot's goal field stays cached
         for i in range(n):
-            ctg[i], hx[i], hy[i] = _bilinear_channels(self._field(goal_xy[i]), self.grid.shape, pts[i],
+            ctg[i], hx[i], hy[i] = _bilinear_channels(self._field(goal_xy[i], cap), self.grid.shape, pts[i],
                                                       self.grid.resolution)
         # near the goal, aim straight at it (the field's cells are coarser than the goal radius)
         dgx = goal_xy[:, 0, None, None] - px

@@ -80,6 +80,7 @@ class Grid:
         self._labels, self.num_components = ndimage.label(self.free, structure=np.ones((3, 3), bool))
         self._edges = self._build_edges()
         self._cache: dict[tuple[int, int], np.ndarray] = {}
+        self.cache_size = 32  # goals whose cost-to-go is kept (0.3 MB each for a 10 x 10 m room)
         self._nearest_free = None
 
     # -- construction ---------------------------------------------------------------------
@@ -198,9 +199,9 @@ class Grid:
         graph = coo_matrix((wts, (rows, cols)), shape=(n + 1, n + 1)).tocsr()
         dist = dijkstra(graph, directed=False, indices=n)[:n].reshape(nx, ny)
         dist[~self.free] = np.inf
-        if len(self._cache) > 512:
-            self._cache.clear()
         self._cache[key] = dist
+        while len(self._cache) > self.cache_size:
+            self._cache.pop(next(iter(self._cache)))  # oldest first (dicts keep insertion order)
         return dist
 
     def cost_to_go_filled(self, goal_xy: np.ndarray, slope: float = 10.0) -> np.ndarray:
