@@ -250,3 +250,27 @@ def test_learn_wing_does_not_import_the_simulator():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_yaml_config_matches_paper_defaults():
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "recipes"))
+    import train as recipe
+
+    cfg, seeds = recipe.parse_cli([f"config={root / 'recipes' / 'configs' / 'train.yaml'}", "steps=50"])
+    default = TrainConfig()
+    assert seeds is None and cfg.steps == 50
+    assert {k: v for k, v in cfg.to_dict().items() if k != "steps"} == {
+        k: v for k, v in default.to_dict().items() if k != "steps"
+    }
+    assert (cfg.lr, cfg.batch_size, cfg.expectile, cfg.gamma, cfg.tau, cfg.ratio) == (
+        3e-4,
+        256,
+        0.7,
+        0.99,
+        0.005,
+        0.015,
+    )
