@@ -127,3 +127,17 @@ def test_rooms_match_their_descriptions():
     assert g3.free.mean() < min(g1.free.mean(), g2.free.mean())
     assert sc3.signed_distance(np.array([[0.3, 1.3]]))[0] == pytest.approx(0.3)  # 0.6 m gap, centred
     assert g3.free_at(np.array([[0.3, 1.3], [5.0, 3.375]])).all()
+
+
+def test_room_figure_with_all_outcome_markers(tmp_path):
+    from fanav_trl.plots import save_room_figure
+
+    sc = load_scenario("SEnv2")
+    paths = [np.array([[1.0, 1.0], [2.0, 1.5]]), np.array([[5.0, 4.0], [6.0, 4.0]]), np.array([[1.0, 6.5]])]
+    out = save_room_figure(tmp_path / "sub" / "room.png", sc, paths, ["success", "crash", "timeout"],
+                           goals=np.array([[2.0, 1.5], [7.0, 4.0], [3.0, 6.5]]), goal_radius=0.2)
+    assert out.is_file() and out.stat().st_size > 10_000
+    with pytest.raises(ValueError, match="unknown outcome"):
+        save_room_figure(tmp_path / "x.png", sc, paths[:1], ["exploded"])
+    with pytest.raises(ValueError, match="one outcome per path"):
+        save_room_figure(tmp_path / "x.png", sc, paths, ["success"])
