@@ -628,7 +628,7 @@ def train(
     if ckpts:
         last_good = ckpts[-1][1]
         start = run.load_state_dict(torch.load(last_good, map_location="cpu", weights_only=True), last_good)
-        _truncate_csv_logs(run_dir, start)
+    _truncate_csv_logs(run_dir, start)  # rows logged after the resumed step (or by a run killed before any)
     logger = _make_logger(cfg, run_dir)
     ckpt_every = cfg.checkpoint_every * cfg.steps_per_epoch
     history: list[dict[str, float]] = []
