@@ -23,6 +23,10 @@ Design choices
   err by more than 2 mm (rays grazing a cylinder or a corner were reported as hits up to 4 m too
   short); in centimetre units both tolerances shrink to 0.01 mm and the largest range error on the
   same beams is 0.1 mm.  Ray-casting cost is unchanged.
+* **Cylinders are capsules** whose straight part spans z in [0, obstacle_height]: in the LiDAR plane
+  and over the robot disc's height they are exactly the cylinder, and Bullet's ray test converges
+  on a capsule (a swept segment) far faster than on a cylinder: 15 vs 35-40 ms per 1080 rays in
+  SEnv1 on the shared 2-core dev box, identical accuracy (0.17 mm worst over 15 random scans).
 * **Collision** = the disc touches an obstacle: ``getClosestPoints(..., distance=0.0)`` is
   non-empty (``getContactPoints`` reports nothing between static bodies, it only reads the
   contact cache of a simulation step, which a kinematic world never runs).  Measured exactness:
@@ -102,8 +106,8 @@ class World:
             half = [k * b.sx / 2, k * b.sy / 2, h / 2]
             children.append((pb.GEOM_BOX, half, 0.0, 0.0, [k * b.x, k * b.y, h / 2], quat))
         for c in self.scenario.cylinders:
-            pos = [k * c.x, k * c.y, h / 2]
-            children.append((pb.GEOM_CYLINDER, [0.0] * 3, k * c.r, h, pos, [0.0, 0.0, 0.0, 1.0]))
+            pos = [k * c.x, k * c.y, h / 2]  # capsule: straight part z in [0, h], caps beyond it
+            children.append((pb.GEOM_CAPSULE, [0.0] * 3, k * c.r, h, pos, [0.0, 0.0, 0.0, 1.0]))
         self.num_obstacle_shapes = len(children)
         links = []
         for i in range(0, len(children), MAX_COMPOUND_CHILDREN):
