@@ -80,6 +80,18 @@ def test_fallback_turns_in_place_when_boxed_in():
     assert a[0, 0] == pytest.approx(ROBOT.v_min) and abs(a[0, 1]) > 0
 
 
+def test_starts_a_centimetre_from_obstacles_escape_and_reach_the_goal():
+    # poses closer than radius + safety (as after injected actions or a student's mistakes): the expert
+    # must back away, not freeze turning in place
+    sc = load_scenario("SEnv1")
+    tasks = [Task(1.8, 2.5 + 0.4 + 0.21, -1.6, 5.0, 5.5),  # 1 cm above the desk pair, facing it
+             Task(0.21, 8.0, math.pi, 4.0, 8.0),  # 1 cm from the west wall, facing it
+             Task(5.0, 4.7 + 0.25 + 0.215, -1.5, 8.0, 8.5)]  # 1.5 cm from the pillar, facing it
+    res = rollout_kinematic(PlannerExpert(sc, ROBOT), tasks)
+    assert res["outcome"] == ["success"] * 3
+    assert res["min_clearance"].min() > 0.0
+
+
 def test_injection_replaces_actions_reproducibly_and_within_limits():
     sc = load_scenario("SEnv1")
     pose = np.tile([[2.0, 7.0, 0.0]], (64, 1))

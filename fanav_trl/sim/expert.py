@@ -218,8 +218,12 @@ class PlannerExpert(TensorDictModuleBase):
         px, py, pth = unicycle_arcs(x, y, th, v, w, self.times[None, None, :])  # (N, C, K)
         pts = np.stack([px, py], -1)
         clear = _bilinear_channels((self._sdf_flat,), self.grid.shape, pts, self.grid.resolution)[0]  # m
-        bound = self.robot.radius + self.safety
-        unsafe = clear < bound
+        # hard clearance bound (m): radius + safety; a robot already closer than that (pushed there by
+        # injected actions or a student policy) may not lose more than 3 mm of it in one period, so
+        # it can back away from the wall instead of freezing, and never below radius + 2 mm
+        now = _bilinear_channels((self._sdf_flat,), self.grid.shape, pose[:, :2], self.grid.resolution)[0]
+        bound = np.clip(now - 0.003, self.robot.radius + 0.002, self.robot.radius + self.safety)
+        unsafe = clear < bound[:, None, None]
         first_bad = unsafe[..., : self.n_first].any(-1)  # (N, C)
         # index of the first unsafe point (K if none) -> points before it are usable
         k_stop = np.where(unsafe.any(-1), unsafe.argmax(-1), K)
