@@ -11,7 +11,9 @@ frame) and writes ``"action"`` (v, w).  It knows the room map (the learned polic
    vectorised over robots x commands x time points.  A command is *rejected* if any point of its
    first control period (held for ``dt``, checked at ``substeps`` points) has bilinear clearance
    below ``radius + safety``; ``safety`` (m, default 0.04) covers the bilinear interpolation error of
-   the grid (<= res / (2 sqrt 2) = 0.018 m at 0.05 m) and the gaps between check points.  Past the
+   the grid (<= res / (2 sqrt 2) = 0.018 m at 0.05 m) and the gaps between check points; a robot
+   already closer than that (after injected actions, or a student being labelled) may lose at most
+   3 mm of clearance per period and never go below ``radius + 2 mm``, so it backs away.  Past the
    first period an arc is *truncated* where its clearance first drops below that bound (the robot
    can always stop and turn in place later, so this is a soft cost, not a rejection).  Each command
    is scored by the best (cost-to-go + time penalty) over its safe points, a heading term (angle
@@ -19,7 +21,8 @@ frame) and writes ``"action"`` (v, w).  It knows the room map (the learned polic
    small penalty for truncation.  If every command is rejected the robot turns in place (a disc
    turning in place cannot collide).
 3. **Failure injection** (:class:`InjectionConfig`): with ``p_random`` an action is replaced by a
-   uniformly random one; with ``burst_prob`` a burst of ``burst_len`` random actions starts.  All
+   uniformly random one; with ``burst_prob`` a burst of ``burst_len`` random actions starts (fresh
+   each step, or one held command with ``hold=True``).  All
    draws come from a ``numpy.random.Generator`` seeded by ``seed``.
 
 :func:`rollout_kinematic` runs the expert in a pure-numpy copy of the env's kinematics (exact
