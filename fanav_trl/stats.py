@@ -4,8 +4,10 @@ Pure numpy (no simulator, no learner).  Outcomes are boolean indicators (success
 timeout of one episode); rates are in %.
 
 * :func:`rate_interval` -- a room's rate over ``[seeds, trials, tasks]`` outcomes with a 95%
-  bootstrap interval that resamples **seeds**, then **trials within each seed** (two-stage), so
-  both the training-seed and the task-sampling variation are in the interval.
+  bootstrap interval that resamples **seeds**, then **the tasks of each trial** (stratified by
+  trial), so both the training-seed and the task-sampling variation are in the interval.  (A trial
+  is a random draw of tasks, so the spread between trials *is* task-sampling variation; resampling
+  whole trials instead would rest on 3 units per seed and cover far less than 95%.)
 * :func:`paired_difference` -- method A minus method B on the *same* tasks: per task and seed the
   difference of the indicators; resampling seeds (seed ``i`` of A paired with seed ``i`` of B)
   and tasks (the same task indices for both methods, which keeps the pairing) independently.
@@ -21,8 +23,8 @@ Example::
     >>> import numpy as np
     >>> out = np.zeros((1, 3, 50), bool); out[:, :, :45] = True   # 90% in every trial
     >>> m, lo, hi = rate_interval(out)
-    >>> (m, lo, hi)
-    (90.0, 90.0, 90.0)
+    >>> m, bool(85 < lo < 90 < hi < 95)
+    (90.0, True)
 """
 
 from __future__ import annotations
@@ -61,12 +63,15 @@ def _percentiles(samples: np.ndarray, ci: float) -> tuple[float, float]:
 
 
 def _rate_samples(x: np.ndarray, rng: np.random.Generator, n_boot: int, seed_idx: np.ndarray | None):
-    """Bootstrap means (in [0, 1]) of ``x [S, T, N]``: seeds resampled (or ``seed_idx [B, S]``), then trials."""
-    s, t, _ = x.shape
-    per_trial = x.mean(axis=2)  # [S, T]
+    """Bootstrap means (in [0, 1]) of ``x [S, T, N]``: seeds resampled (or ``seed_idx [B, S]``), then
+    the tasks of every (seed, trial) resampled within that trial."""
+    s, t, n = x.shape
     si = rng.integers(s, size=(n_boot, s)) if seed_idx is None else seed_idx
-    ti = rng.integers(t, size=(n_boot, s, t))
-    return per_trial[si[..., None], ti].mean(axis=(1, 2))  # [B]
+    out = np.zeros(n_boot)
+    for j in range(t):  # memory: B x S x N per trial
+        ti = rng.integers(n, size=(n_boot, s, n))
+        out += x[si[..., None], j, ti].mean(axis=(1, 2))
+    return out / t
 
 
 def rate_interval(outcomes, *, n_boot: int = DEFAULT_BOOT, ci: float = 0.95, seed: int = 0
@@ -74,8 +79,8 @@ def rate_interval(outcomes, *, n_boot: int = DEFAULT_BOOT, ci: float = 0.95, see
     """(mean, lo, hi) in % of the rate behind boolean ``outcomes [seeds, trials, tasks]``.
 
     The mean is over all episodes (each trial weighs the same; trials have equal size).  The
-    interval resamples seeds, then trials within each resampled seed.  With one seed it is the
-    bootstrap over trials only (honest, but coarse with 3 trials).
+    interval resamples seeds, then the tasks within every trial of each resampled seed; with one
+    seed it holds only the task-sampling uncertainty of that one policy.
     """
     x = _check_outcomes(outcomes, "outcomes", 3)
     _check_level(ci, n_boot)

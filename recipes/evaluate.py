@@ -117,7 +117,7 @@ def evaluate(target: str, opts: dict) -> dict:
         table[lab] = res.rates
         by_label[lab] = res
     if len(results) > 1:
-        table["all seeds"] = pooled_rates(results, rooms)
+        table["all seeds"] = pooled_rates(results, list(results[0].episodes))
     write_table(out / "table.csv", table)
     title = (f"{target}: {opts['split']} split, {opts['trials']} x {opts['tasks']} tasks per room, "
              f"{len(paths)} checkpoint(s)")

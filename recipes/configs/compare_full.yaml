@@ -1,0 +1,31 @@
+# The paper's protocol: 200k transitions (9:1) in SEnv1, 300k updates, 5 seeds, 3 x 50 tasks per room.
+# Data: pass dataset=data/SEnv1_200k to reuse a collected dataset (recipes/collect.py), else it is collected.
+description: >-
+  The paper's protocol (Table II and text): 200k transitions, success:collision 9:1, 300k updates
+  (1000 per epoch, snapshot every 10 epochs), 5 training seeds, checkpoints selected on 100 SEnv1
+  validation tasks, 3 evaluation trials x 50 tasks per room.
+seeds: [0, 1, 2, 3, 4]
+collect:
+  total: 200000
+  policy: auto          # the LiDAR demonstrator if its checkpoint exists, else the PlannerExpert
+  num_envs: 8
+  segment: 20000
+  workers: 2
+train:
+  steps: 300000
+  steps_per_epoch: 1000
+  checkpoint_every: 10
+  log_every: 1000
+  num_threads: 2
+select: validation
+select_rooms: [SEnv1]
+select_tasks: 100
+eval:
+  rooms: [SEnv1, SEnv2, SEnv3]
+  trials: 3
+  tasks: 50
+  workers: 2
+sweep:
+  ratios: [0.0, 0.005, 0.015, 0.05, natural]
+  rooms: [SEnv1, SEnv2, SEnv3]
+  tasks: 100
