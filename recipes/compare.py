@@ -365,10 +365,8 @@ def stage_select(cfg: dict, runs: dict) -> dict:
 
 def stage_eval(cfg: dict, chosen: dict) -> dict:
     """``{method: [EvalResult per seed]}`` on the evaluation trials (each policy once)."""
+    kwargs = _eval_kwargs(cfg)
     e = cfg["eval"]
-    kwargs = dict(scenarios=list(e["rooms"]), trials=int(e["trials"]), tasks=int(e["tasks"]), split="trials",
-                  robot=cfg["robot"], max_steps=int(e["max_steps"]) or None)
-    Evaluator(**kwargs)  # fail fast on unknown rooms or too few tasks
     flat = [(m, s, p) for m, per in chosen.items() for s, (p, _, _) in per.items()]
     results = evaluate_cached([p for _, _, p in flat], kwargs, workers=int(e["workers"]))
     out: dict = {m: [] for m in chosen}
@@ -530,8 +528,15 @@ def _prepare(cfg: dict, argv: list[str]) -> Path:
     return folder
 
 
+def _eval_kwargs(cfg: dict) -> dict:
+    e = cfg["eval"]
+    return dict(scenarios=list(e["rooms"]), trials=int(e["trials"]), tasks=int(e["tasks"]), split="trials",
+                robot=cfg["robot"], max_steps=int(e["max_steps"]) or None)
+
+
 def run_compare(cfg: dict, argv: list[str]) -> dict:
     t_start = time.time()
+    Evaluator(**_eval_kwargs(cfg))  # unknown rooms / too few tasks: refuse before any work
     folder = _prepare(cfg, argv)
     timings = {}
     t0 = time.time()
@@ -631,17 +636,17 @@ def natural_share(meta: dict) -> float:
 def run_sweep(cfg: dict, argv: list[str]) -> dict:
     """IQL-CA over rho on validation tasks; SR/CR against rho (no evaluation trial is touched)."""
     t_start = time.time()
+    sw = cfg["sweep"]
+    kwargs = dict(scenarios=list(sw["rooms"]), trials=1, tasks=int(sw["tasks"]), split="validation",
+                  robot=cfg["robot"], max_steps=int(cfg["eval"]["max_steps"]) or None, keep_trajectories=False)
+    Evaluator(**kwargs)  # refuse bad rooms / task counts before any work
     folder = _prepare(cfg, argv)
     dataset, meta = stage_data(cfg)
     from fanav_trl.learn.data import load_dataset
 
     data = load_dataset(dataset)
     run_root = Path(cfg["run_root"] or f"runs/compare_{cfg['name']}")
-    sw = cfg["sweep"]
     seeds = list(sw["seeds"] or cfg["seeds"])
-    kwargs = dict(scenarios=list(sw["rooms"]), trials=1, tasks=int(sw["tasks"]), split="validation",
-                  robot=cfg["robot"], max_steps=int(cfg["eval"]["max_steps"]) or None, keep_trajectories=False)
-    Evaluator(**kwargs)
     nat = natural_share(meta)
     rows = []
     for rho in sw["ratios"]:

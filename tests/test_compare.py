@@ -1,0 +1,124 @@
+"""recipes/compare.py on a micro budget: tiny dataset, tens of updates, 1 seed, 2 tasks per room."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from fanav_trl.learn.data import DatasetWriter, Episode
+from fanav_trl.learn.training import synthetic_rows
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+import compare  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """A D_exp / D_col folder in the env's observation layout (40 = 36 LiDAR bins + 4), 8-step episodes."""
+    ds = tmp_path_factory.mktemp("data") / "ds"
+    with DatasetWriter(ds, {"robot": "turtlebot", "policy": "synthetic"},
+                       capacity={"exp": 320, "col": 80, "timeout": 0}) as w:
+        for outcome, n, seed in (("exp", 40, 0), ("col", 10, 1)):
+            rows = synthetic_rows(n, outcome, obs_dim=40, seed=seed)
+            rows["observation"].clamp_(0, 1)
+            rows["next", "observation"].clamp_(0, 1)
+            for e in range(n):
+                ep = rows[e * 8:(e + 1) * 8].exclude("episode", "is_exp")
+                ep.set("regime", torch.zeros(8, 1, dtype=torch.int64))
+                w.add(Episode(outcome=outcome, data=ep, regime=0, source=e))
+        w.commit()
+    return ds
+
+
+def micro(tmp_path, dataset, *extra):
+    return [f"name={tmp_path / 'res'}", f"dataset={dataset}", f"run_root={tmp_path / 'runs'}",
+            "train.steps=20", "train.steps_per_epoch=10", "train.log_every=10", "train.batch_size=32",
+            "train.hidden=32,32", "eval.trials=1", "eval.tasks=2", "eval.max_steps=15", "n_boot=200",
+            "select_tasks=2", *extra]
+
+
+def test_compare_micro_budget_writes_table_iii_shaped_files(tmp_path, dataset):
+    argv = micro(tmp_path, dataset, "select=validation")
+    assert compare.main(argv) == 0
+    out = tmp_path / "res"
+    for f in ("table.csv", "table.md", "table_ci.csv", "table_ci.md", "table_with_paper.csv", "paired.csv",
+              "paired.md", "fig5_SEnv3.png", "episodes.json", "summary.json", "config.yaml", "command.txt"):
+        assert (out / f).is_file(), f
+    rows = list(csv.DictReader(open(out / "table.csv")))
+    assert [(r["method"], r["metric"]) for r in rows] == [
+        (m, k) for m in ("BC", "IQL-DM", "IQL-SO", "IQL-CA") for k in ("SR", "CR", "TR")]
+    assert list(rows[0]) == ["method", "metric"] + [f"{r}_{s}" for r in ("SEnv1", "SEnv2", "SEnv3", "Overall")
+                                                      for s in ("mean", "std")]
+    for m in ("BC", "IQL-DM", "IQL-SO", "IQL-CA"):  # every room's SR + CR + TR = 100 %
+        per = {r["metric"]: r for r in rows if r["method"] == m}
+        for room in ("SEnv1", "SEnv2", "SEnv3", "Overall"):
+            total = sum(float(per[k][f"{room}_mean"]) for k in ("SR", "CR", "TR"))
+            assert total == pytest.approx(100.0, abs=0.02)
+            # 1 seed x 1 trial x 2 tasks: every per-room rate is 0, 50 or 100 %
+            if room != "Overall":
+                assert all(float(per[k][f"{room}_mean"]) in (0.0, 50.0, 100.0) for k in per)
+    # the paper's rows sit beside ours
+    paper = [r["method"] for r in csv.DictReader(open(out / "table_with_paper.csv"))]
+    assert paper[:6] == ["BC (ours)"] * 3 + ["BC (paper)"] * 3
+    ci = list(csv.DictReader(open(out / "table_ci.csv")))
+    assert len(ci) == 12 and all(float(r["SEnv1_lo"]) <= float(r["SEnv1_mean"]) <= float(r["SEnv1_hi"]) for r in ci)
+    paired = list(csv.DictReader(open(out / "paired.csv")))
+    # vs BC: 3 methods; vs IQL-SO: 3 methods; x (SR, CR) x (3 rooms + Overall)
+    assert len(paired) == 2 * 3 * 2 * 4
+    assert {r["baseline"] for r in paired} == {"BC", "IQL-SO"}
+    # episodes: 2 tasks per room per method, outcome flags consistent with the table
+    eps = json.loads((out / "episodes.json").read_text())
+    sr1 = 100 * sum(eps["BC"]["0"]["SEnv1"]["success"][0]) / 2
+    assert sr1 == float(next(r for r in rows if r["method"] == "BC" and r["metric"] == "SR")["SEnv1_mean"])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["select"] == "validation"
+    sel = summary["selection"]["IQL-CA"]["0"]
+    assert sel["step"] in (10, 20) and Path(sel["actor"]).name.startswith("actor_")
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert cfg["train"]["steps"] == 20 and cfg["eval"]["tasks"] == 2
+    assert (out / "command.txt").read_text().startswith("python recipes/compare.py name=")
+
+    # rerun: training resumes as finished and evaluations come from the cache (same numbers)
+    before = (out / "table.csv").read_text()
+    assert compare.main(argv) == 0
+    assert (out / "table.csv").read_text() == before
+
+
+def test_sweep_on_validation_tasks(tmp_path, dataset):
+    argv = micro(tmp_path, dataset, "mode=sweep", "sweep.ratios=0,0.05,natural", "sweep.rooms=SEnv1",
+                 "sweep.tasks=2", "train.steps=10")
+    assert compare.main(argv) == 0
+    rows = list(csv.DictReader(open(tmp_path / "res" / "sweep.csv")))
+    assert [r["rho"] for r in rows] == ["0.0", "0.05", "natural"]
+    assert float(rows[2]["rho_value"]) == pytest.approx(80 / 400)  # D_col's share of the rows
+    assert (tmp_path / "res" / "sweep.png").is_file()
+
+
+def test_bad_settings_are_refused(tmp_path, dataset):
+    with pytest.raises(SystemExit, match="unknown budget 'huge'"):
+        compare.load_config(["budget=huge"])
+    with pytest.raises(SystemExit, match="unknown setting 'train.stepz'"):
+        compare.load_config(["train.stepz=3"])
+    with pytest.raises(SystemExit, match="methods=.*choose from"):
+        compare.load_config(["methods=bc,ppo"])
+    with pytest.raises(SystemExit, match="is not a folder"):
+        compare.load_config([f"dataset={tmp_path / 'none'}"])
+    with pytest.raises(SystemExit, match="unknown scenario 'SEnv9'"):
+        compare.main(micro(tmp_path, dataset, "eval.rooms=SEnv9", "methods=bc", "train.steps=2"))
+
+
+@pytest.mark.parametrize("budget", ["demo", "session", "full"])
+def test_presets_load(budget):
+    cfg = compare.load_config([f"budget={budget}"])
+    assert cfg["methods"] == ["bc", "iql_dm", "iql_so", "iql_ca"]
+    if budget == "full":  # the paper's protocol
+        assert (cfg["collect"]["total"], cfg["train"]["steps"], len(cfg["seeds"])) == (200_000, 300_000, 5)
+        assert (cfg["eval"]["trials"], cfg["eval"]["tasks"]) == (3, 50)
