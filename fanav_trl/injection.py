@@ -174,10 +174,13 @@ def make_collect_env(scenario: str, robot: str, num_envs: int, seed: int, max_st
 
 def make_collect_policy(policy: str, scenario: str, robot: str, seed: int, *, injection: NearMissConfig,
                         expert_p_random: float = 0.0, expert_burst_prob: float = 0.0,
+                        demo_std: tuple[float, float] = (0.0, 0.0), demo_burst_prob: float = 0.0,
                         lidar_bins: int = 36, loader=None):
-    """The collection policy: ``policy="expert"`` (PlannerExpert) or a demonstrator checkpoint path
-    (loaded with ``loader(path)``, default ``fanav_trl.demonstrator.load_demonstrator``), wrapped
-    in a :class:`NearMissInjector` seeded by ``seed``."""
+    """The collection policy: ``policy="expert"`` (PlannerExpert, with its own random-action
+    injection ``expert_p_random`` / ``expert_burst_prob``) or a demonstrator checkpoint path (loaded
+    with ``fanav_trl.demonstrator.load_demonstrator(path, noise, seed)`` with Gaussian action noise
+    ``demo_std`` (m/s, rad/s) and random bursts ``demo_burst_prob``, or with ``loader(path)`` if
+    given), wrapped in a :class:`NearMissInjector`; every draw is seeded from ``seed``."""
     from fanav_trl.sim.env import OBS_RANGE
     from fanav_trl.sim.expert import InjectionConfig, PlannerExpert
     from fanav_trl.sim.scenario import load_robot
@@ -188,15 +191,12 @@ def make_collect_policy(policy: str, scenario: str, robot: str, seed: int, *, in
     if policy == "expert":
         inj = InjectionConfig(p_random=expert_p_random, burst_prob=expert_burst_prob)
         base = PlannerExpert(scenario, robot, seed=s_base, injection=inj)
-    else:
-        if loader is None:
-            try:
-                from fanav_trl.demonstrator import load_demonstrator as loader
-            except ImportError as e:
-                raise ImportError(
-                    f"policy={policy!r} needs fanav_trl.demonstrator.load_demonstrator, which is not "
-                    "available; use policy=expert"
-                ) from e
+    elif loader is not None:
         base = loader(policy)
+    else:
+        from fanav_trl.demonstrator import NoiseConfig, load_demonstrator
+
+        noise = NoiseConfig(std=tuple(float(x) for x in demo_std), burst_prob=float(demo_burst_prob))
+        base = load_demonstrator(policy, noise=noise, seed=s_base)
     return NearMissInjector(base, v_max=prof.v_max, w_max=prof.w_max, lidar_bins=lidar_bins,
                             obs_range=OBS_RANGE, config=injection, seed=s_inj)

@@ -4,7 +4,7 @@ Usage::
 
     python recipes/collect.py                                  # 200k transitions, 9:1, SEnv1
     python recipes/collect.py out=data/small total=5000 policy=expert workers=2
-    python recipes/collect.py policy=results/demonstrator/demonstrator.pt
+    python recipes/collect.py policy=runs/demonstrator/demonstrator.pt
 
 Every setting is a field of :class:`CollectConfig`; override any with ``key=value``.
 
@@ -68,7 +68,7 @@ from fanav_trl.learn.data import (  # noqa: E402
     check_dataset,
 )
 
-DEFAULT_DEMONSTRATOR = "results/demonstrator/demonstrator.pt"
+DEFAULT_DEMONSTRATOR = "runs/demonstrator/demonstrator.pt"  # recipes/demonstrator.py default out
 
 
 @dataclass
@@ -95,6 +95,8 @@ class CollectConfig:
     modes: tuple[str, ...] = ("noise", "goal", "frozen")
     expert_p_random: float = 0.0  # PlannerExpert's own random-action injection (per step)
     expert_burst_prob: float = 0.0
+    demo_std: tuple[float, ...] = (0.0, 0.0)  # demonstrator Gaussian action noise (m/s, rad/s)
+    demo_burst_prob: float = 0.0  # demonstrator random-action bursts (per step)
     probe: int = 0  # frames without any collision before giving up; 0 -> max(2 segments, 10% total)
     # runtime only (not part of the dataset identity)
     progress: bool = True
@@ -134,6 +136,8 @@ def parse_cli(argv: list[str], cfg: CollectConfig | None = None) -> CollectConfi
                 val = float(v)
             elif isinstance(cur, tuple):
                 val = tuple(x for x in v.split(",") if x)
+                if cur and all(isinstance(x, float) for x in cur):
+                    val = tuple(float(x) for x in val)
             else:
                 val = v
         except ValueError:
@@ -189,7 +193,8 @@ def build_collector(cfg: CollectConfig, segment: int, p_arm: float):
     envs = [functools.partial(make_collect_env, cfg.scenario, cfg.robot, cfg.num_envs, es, cfg.max_steps)
             for es, _ in seeds]
     pols = [functools.partial(make_collect_policy, cfg.policy, cfg.scenario, cfg.robot, ps, injection=inj,
-                              expert_p_random=cfg.expert_p_random, expert_burst_prob=cfg.expert_burst_prob)
+                              expert_p_random=cfg.expert_p_random, expert_burst_prob=cfg.expert_burst_prob,
+                              demo_std=tuple(float(x) for x in cfg.demo_std), demo_burst_prob=cfg.demo_burst_prob)
             for _, ps in seeds]
     fpb = cfg.num_envs * cfg.frames_per_batch
     if cfg.workers == 1:

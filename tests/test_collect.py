@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import os
 import shutil
 import signal
@@ -122,23 +123,24 @@ def test_kill_and_resume_gives_the_same_dataset(small_run, tmp_path):
         if proc.poll() is None:
             proc.kill()
     killed = _meta(out)
-    assert killed is not None and not killed["complete"]
-    assert killed["counts"]["exp"] < ref_meta["counts"]["exp"] or killed["counts"]["col"] < ref_meta["counts"]["col"]
+    assert killed is not None and not killed["complete"], f"killed too late: {killed and killed['counts']}"
+    assert killed["counts"] != ref_meta["counts"], (killed["counts"], ref_meta["counts"])
     # the killed folder holds whole committed episodes only
     check_dataset(out)
     # resume with the same command: continues, completes, equals the uninterrupted run row for row
     res = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=400)
     assert res.returncode == 0, res.stderr[-2000:]
     meta = _meta(out)
-    assert meta["complete"] and meta["counts"] == ref_meta["counts"]
-    assert meta["episodes"] == ref_meta["episodes"]
+    info = (killed["counts"], killed["state"], meta["counts"], ref_meta["counts"])
+    assert meta["complete"] and meta["counts"] == ref_meta["counts"], info
+    assert meta["episodes"] == ref_meta["episodes"], info
     a, b = load_dataset(out), load_dataset(ref_out)
     check_dataset(a)
     for o in OUTCOMES:
         ta, tb = a.data[o], b.data[o]
         assert ta.shape == tb.shape
         for k in tb.keys(include_nested=True, leaves_only=True):
-            assert torch.equal(ta[k], tb[k]), f"{o}/{k} differs after resume"
+            assert torch.equal(ta[k], tb[k]), f"{o}/{k} differs after resume {info}"
 
 
 def test_refuses_other_config_and_completed_is_noop(small_run, capsys):
@@ -184,3 +186,67 @@ def test_adapt_p_arm():
     # too few collision rows (5% seen, 10% wanted) -> arm more; too many -> arm less
     assert collect.adapt_p_arm(0.2, 900, 100, 95, 5) == pytest.approx(0.2 * 0.1 / 0.05)
     assert collect.adapt_p_arm(0.2, 900, 100, 70, 30) == pytest.approx(0.2 * 0.1 / 0.3)
+
+
+# ------------------------------------------------------------------------------------------------
+# the near-miss injector on hand-made observations (no simulator)
+# ------------------------------------------------------------------------------------------------
+from tensordict import TensorDict  # noqa: E402
+from tensordict.nn import TensorDictModule  # noqa: E402
+
+from fanav_trl.injection import NearMissConfig, NearMissInjector  # noqa: E402
+
+V_MAX, W_MAX = 0.5, math.pi / 2
+
+
+def _obs_td(min_bins, phi_over_pi=0.25, init=False):
+    n = len(min_bins)
+    obs = torch.ones(n, 40)
+    obs[:, 0] = torch.tensor(min_bins)  # one bin holds the closest range / 5 m
+    obs[:, 37] = phi_over_pi
+    return TensorDict({"observation": obs, "is_init": torch.full((n, 1), init)}, [n])
+
+
+def _base():
+    return TensorDictModule(lambda o: torch.tensor([0.1, 0.0]).expand(o.shape[0], 2).clone(),
+                            in_keys=["observation"], out_keys=["action"])
+
+
+def test_injector_branches_only_at_near_miss():
+    cfg = NearMissConfig(p_arm=1.0, near_range=0.45, min_step=2, modes=("goal",))
+    inj = NearMissInjector(_base(), v_max=V_MAX, w_max=W_MAX, config=cfg, seed=0)
+    near = [1.0, 0.05, 0.08]  # env 0 is 5 m from anything, envs 1-2 at 0.25 m / 0.40 m
+    regimes, actions = [], []
+    for t in range(4):
+        td = inj(_obs_td(near, init=(t == 0)))
+        regimes.append(td["regime"].flatten().tolist())
+        actions.append(td["action"])
+    # armed (1) until step 2, then envs 1 and 2 branch to drive-at-goal (3); env 0 never does
+    assert regimes == [[1, 1, 1], [1, 1, 1], [1, 3, 3], [1, 3, 3]]
+    assert torch.allclose(actions[0], torch.tensor([0.1, 0.0]).expand(3, 2))
+    goal_w = min(2 * 0.25 * math.pi, W_MAX)
+    assert torch.allclose(actions[3][1:], torch.tensor([V_MAX, goal_w]).expand(2, 2))
+    assert torch.allclose(actions[3][0], torch.tensor([0.1, 0.0]))
+    # a new episode (is_init) clears the branch
+    td = inj(_obs_td(near, init=True))
+    assert td["regime"].flatten().tolist() == [1, 1, 1] and not td["injected"].any()
+
+
+def test_injector_off_frozen_and_deterministic():
+    off = NearMissInjector(_base(), v_max=V_MAX, w_max=W_MAX, config=NearMissConfig(p_arm=0.0, min_step=0))
+    for t in range(3):
+        td = off(_obs_td([0.01, 0.01], init=t == 0))
+        assert td["regime"].flatten().tolist() == [0, 0]
+        assert torch.allclose(td["action"], torch.tensor([0.1, 0.0]).expand(2, 2))
+
+    def run(seed):
+        cfg = NearMissConfig(p_arm=1.0, min_step=0, modes=("frozen",))
+        inj = NearMissInjector(_base(), v_max=V_MAX, w_max=W_MAX, config=cfg, seed=seed)
+        return torch.stack([inj(_obs_td([0.01] * 4, init=t == 0))["action"] for t in range(5)])
+
+    a = run(1)
+    assert torch.equal(a, run(1))  # same seed, same draws
+    assert (a == a[0]).all()  # a frozen turn holds one command
+    assert (a[0, :, 0] >= 0.6 * V_MAX - 1e-6).all() and (a[0, :, 1].abs() >= 0.3 * W_MAX - 1e-6).all()
+    with pytest.raises(KeyError, match="InitTracker"):
+        off(TensorDict({"observation": torch.ones(1, 40)}, [1]))
