@@ -11,6 +11,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections import namedtuple
 from pathlib import Path
@@ -35,12 +36,31 @@ def _cfg(out, *extra):
     return collect.parse_cli([f"out={out}", *SMALL, *extra])
 
 
+def _private_dir():
+    # not pytest's tmp_path: concurrent pytest sessions of the same user prune each other's
+    # numbered base folders, which can remove a folder while a long test still uses it
+    return Path(tempfile.mkdtemp(prefix="fanav_collect_"))
+
+
+@pytest.fixture
+def tmp_path():
+    d = _private_dir()
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
 @pytest.fixture(scope="module")
-def small_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("collect") / "ds"
+def small_run():
+    base = _private_dir()
+    yield from _small_run(base)
+    shutil.rmtree(base, ignore_errors=True)
+
+
+def _small_run(base):
+    out = base / "ds"
     t = time.time()
     meta = collect.run(_cfg(out))
-    return out, meta, time.time() - t
+    yield out, meta, time.time() - t
 
 
 def test_small_collection_integrity(small_run):
