@@ -372,6 +372,8 @@ def test_schema_and_folder_errors(tmp_path, toy_batches):
     with pytest.raises(DatasetError) as ei:
         load_dataset(tmp_path / "ds")
     assert "schema version 99" in _one_line(ei)
+    with pytest.raises(DatasetError, match="schema version 99"):  # the writer refuses it too
+        DatasetWriter(tmp_path / "ds", CFG, capacity=CAP)
     meta["schema"] = "something.else"
     (tmp_path / "ds" / "metadata.json").write_text(json.dumps(meta))
     with pytest.raises(DatasetError, match="not a fanav_trl dataset"):

@@ -450,7 +450,11 @@ class DatasetWriter:
         self.path.mkdir(parents=True, exist_ok=True)
         self._lock_fd = self._lock()
         if meta_path.exists():
-            meta = _read_metadata(self.path)
+            try:
+                meta = _read_metadata(self.path)
+            except DatasetError:
+                self._unlock()
+                raise
             d = _diff(meta["config"], self.config)
             if d:
                 self._unlock()
