@@ -45,15 +45,20 @@ from torchrl.objectives import IQLLoss, SoftUpdate
 
 from fanav_trl.keys import ACTION, EPISODE, IS_EXP, OBSERVATION, STEP
 from fanav_trl.learn.buffers import RatioReplayBuffer
+from fanav_trl.learn.fused import PRECISIONS, FusedData, StackedIQL, StackedSampler, check_precision
 from fanav_trl.learn.losses import BCLoss, FailureAwareIQLLoss
 from fanav_trl.learn.models import _atomic_write, make_actor, make_qvalue, make_value, save_actor
 
-__all__ = ["METHODS", "TrainConfig", "TrainResult", "train", "train_seeds", "RESUME_NEUTRAL"]
+__all__ = ["METHODS", "TrainConfig", "TrainResult", "train", "train_seeds", "train_stack", "RESUME_NEUTRAL"]
 
 METHODS = ("iql_ca", "iql_so", "iql_dm", "bc")
 CKPT_FORMAT = "fanav_trl.train_checkpoint/1"
 # config fields that may change between a run and its resumption
-RESUME_NEUTRAL = frozenset({"steps", "run_dir", "dataset", "progress", "logger", "num_threads", "keep_checkpoints"})
+RESUME_NEUTRAL = frozenset(
+    {"steps", "run_dir", "dataset", "progress", "logger", "num_threads", "keep_checkpoints", "compile"}
+)
+# fields in which the runs of one vectorised stack may differ (everything else must agree)
+STACK_VARYING = frozenset({"seed", "method", "ratio", "run_dir"})
 TRAIN_KEYS = (
     OBSERVATION,
     ACTION,
@@ -102,6 +107,9 @@ class TrainConfig:
     action_high: tuple[float, ...] = (0.5, math.pi / 2)
     action_margin: float = 1e-3  # dataset actions are clamped this fraction of the range inside the bounds
     device: str = "cpu"
+    fused: bool = False  # the fused update of fanav_trl.learn.fused (same semantics, own sampling stream)
+    precision: str = "fp32"  # fp32 | bf16 (autocast of the network passes; fused only)
+    compile: bool = False  # torch.compile the fused loss phases (eager fallback)
     num_threads: int | None = None  # torch.set_num_threads; None leaves torch's default
     logger: str = "csv"  # csv | tensorboard | none
     progress: bool = True
@@ -147,6 +155,17 @@ class TrainConfig:
             bad("crash_oversample", "must be an int >= 1")
         if self.crash_oversample < 1:
             bad("crash_oversample", "must be an int >= 1 (1 = no oversampling)")
+        for name in ("fused", "compile"):
+            if not isinstance(getattr(self, name), bool):
+                bad(name, "must be true or false")
+        if self.precision not in PRECISIONS:
+            bad("precision", f"use one of {', '.join(PRECISIONS)}")
+        if self.precision != "fp32" and not self.fused:
+            bad("precision", "bf16 autocast is implemented in the fused update; set fused=True or precision='fp32'")
+        if self.compile and not self.fused:
+            bad("compile", "torch.compile applies to the fused update; set fused=True or compile=False")
+        if self.fused and self.loss_function != "l2":
+            bad("loss_function", "the fused update implements 'l2' only; set fused=False for other TD losses")
         if self.logger not in ("csv", "tensorboard", "none"):
             bad("logger", "use 'csv', 'tensorboard' or 'none'")
         if len(self.action_low) != len(self.action_high) or not all(
@@ -568,9 +587,11 @@ def _truncate_csv_logs(run_dir: Path, step: int) -> None:
             p.write_text("".join(ln + "\n" for ln in keep))
 
 
-def _save_checkpoint(run: _Run, run_dir: Path, step: int) -> Path:
+def _save_checkpoint(run: _Run, run_dir: Path, step: int, extra: dict | None = None) -> Path:
     path = _ckpt_dir(run_dir) / f"ckpt_{step:08d}.pt"
     sd = run.state_dict(step)
+    if extra:
+        sd.update(extra)
     _atomic_write(path, lambda tmp: torch.save(sd, tmp))
     save_actor(run.actor, run_dir / "actors" / f"actor_{step:08d}.pt", metadata=_actor_meta(run, step))
     for _, old in _checkpoints(run_dir)[: -run.cfg.keep_checkpoints]:
@@ -593,24 +614,17 @@ def _actor_meta(run: _Run, step: int) -> dict:
 # ---------------------------------------------------------------------------------------- entry points
 
 
-def train(
-    cfg: TrainConfig,
-    data=None,
-    *,
-    callback: Callable[[int, dict], None] | None = None,
-) -> TrainResult:
-    """Train (or resume) one run. ``data``: a dataset folder, a ``Datasets`` from ``load_dataset``, or a
-    mapping ``{"exp": TensorDict, "col": TensorDict}`` of rows; ``None`` reads ``cfg.dataset``.
+@dataclass
+class _Opened:
+    run: _Run
+    run_dir: Path
+    start: int
+    last_good: Path | None
+    ckpt: dict | None  # the loaded checkpoint (None for a fresh run)
 
-    ``callback(step, losses)`` is called after every update (e.g. to stop a run from a test).
-    """
-    cfg.validate()
-    if data is None:
-        if cfg.dataset is None:
-            raise ValueError("no training data: set TrainConfig.dataset to a dataset folder or pass data=")
-        data = cfg.dataset
-    if cfg.num_threads is not None:
-        torch.set_num_threads(int(cfg.num_threads))
+
+def _open(cfg: TrainConfig, data) -> _Opened:
+    """Check ``run_dir`` against ``cfg``, build the run, write config.json and load the last checkpoint."""
     device = torch.device(cfg.device)
     run_dir = Path(cfg.run_dir)
     cfg_path = run_dir / "config.json"
@@ -622,13 +636,48 @@ def train(
     run = _Run(cfg, data, device)
     run_dir.mkdir(parents=True, exist_ok=True)
     _atomic_write(cfg_path, lambda tmp: Path(tmp).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n"))
-
-    start, last_good = 0, None
+    start, last_good, sd = 0, None, None
     ckpts = _checkpoints(run_dir)
     if ckpts:
         last_good = ckpts[-1][1]
-        start = run.load_state_dict(torch.load(last_good, map_location="cpu", weights_only=True), last_good)
+        sd = torch.load(last_good, map_location="cpu", weights_only=True)
+        start = run.load_state_dict(sd, last_good)
     _truncate_csv_logs(run_dir, start)  # rows logged after the resumed step (or by a run killed before any)
+    return _Opened(run, run_dir, start, last_good, sd)
+
+
+def _resolve_data(cfg: TrainConfig, data):
+    if data is None:
+        if cfg.dataset is None:
+            raise ValueError("no training data: set TrainConfig.dataset to a dataset folder or pass data=")
+        data = cfg.dataset
+    if isinstance(data, (str, os.PathLike)):
+        from fanav_trl.learn.data import load_dataset
+
+        data = load_dataset(data)
+    return data
+
+
+def train(
+    cfg: TrainConfig,
+    data=None,
+    *,
+    callback: Callable[[int, dict], None] | None = None,
+) -> TrainResult:
+    """Train (or resume) one run. ``data``: a dataset folder, a ``Datasets`` from ``load_dataset``, or a
+    mapping ``{"exp": TensorDict, "col": TensorDict}`` of rows; ``None`` reads ``cfg.dataset``.
+
+    ``callback(step, losses)`` is called after every update (e.g. to stop a run from a test).
+    With ``cfg.fused`` the run goes through :func:`train_stack` (a stack of one).
+    """
+    cfg.validate()
+    if cfg.fused:
+        return train_stack([cfg], data, callback=callback)[0]
+    data = _resolve_data(cfg, data)
+    if cfg.num_threads is not None:
+        torch.set_num_threads(int(cfg.num_threads))
+    opened = _open(cfg, data)
+    run, run_dir, start, last_good = opened.run, opened.run_dir, opened.start, opened.last_good
     logger = _make_logger(cfg, run_dir)
     ckpt_every = cfg.checkpoint_every * cfg.steps_per_epoch
     history: list[dict[str, float]] = []
@@ -674,8 +723,13 @@ def train(
     return TrainResult(run_dir=run_dir, step=step, actor_path=actor_path, history=history, resumed_from=start)
 
 
-def train_seeds(cfg: TrainConfig, seeds, data=None, **kw) -> list[TrainResult]:
-    """Train one run per seed, in ``<cfg.run_dir>/seed_<s>`` (sequentially; each resumes on its own)."""
+def train_seeds(cfg: TrainConfig, seeds, data=None, *, vectorized: bool = False, **kw) -> list[TrainResult]:
+    """Train one run per seed, in ``<cfg.run_dir>/seed_<s>``.
+
+    ``vectorized=False``: one after another (each resumes on its own). ``vectorized=True``: all seeds
+    side by side in one process through :func:`train_stack` (fused update, stacked parameters; each
+    run keeps its own data order, target nets and optimizer state); the configs get ``fused=True``.
+    """
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be a non-empty list of distinct ints (got {seeds})")
@@ -685,10 +739,180 @@ def train_seeds(cfg: TrainConfig, seeds, data=None, **kw) -> list[TrainResult]:
         from fanav_trl.learn.data import load_dataset
 
         data = load_dataset(data)
+    cfgs = [dataclasses.replace(cfg, seed=s, run_dir=str(Path(cfg.run_dir) / f"seed_{s}")) for s in seeds]
+    if vectorized:
+        return train_stack([dataclasses.replace(c, fused=True) for c in cfgs], data, **kw)
+    return [train(c, data, **kw) for c in cfgs]
+
+
+def _check_stackable(cfgs: list[TrainConfig]) -> None:
+    ref = cfgs[0].to_dict()
+    for c in cfgs[1:]:
+        d = c.to_dict()
+        bad = sorted(k for k in ref if k not in STACK_VARYING and ref[k] != d[k])
+        if bad:
+            k = bad[0]
+            raise ValueError(
+                f"runs of one stack must agree on {bad} (e.g. {k}: {ref[k]!r} vs {d[k]!r}); only "
+                f"{sorted(STACK_VARYING)} may differ -- train the others in another stack"
+            )
+    dirs = [str(Path(c.run_dir).resolve()) for c in cfgs]
+    if len(set(dirs)) != len(dirs):
+        raise ValueError("runs of one stack need distinct run_dir folders; give each run its own")
+
+
+def train_stack(
+    cfgs,
+    data=None,
+    *,
+    callback: Callable[[int, dict], None] | None = None,
+) -> list[TrainResult]:
+    """Train (or resume) K runs side by side with the fused update (:mod:`fanav_trl.learn.fused`).
+
+    ``cfgs``: TrainConfigs that may differ only in :data:`STACK_VARYING` (seed, method, ratio,
+    run_dir); IQL methods share one stack, BC runs (no critics) form a second one, trained after the
+    first. Each run writes its own run folder exactly as :func:`train` does (config, checkpoints with
+    the fused optimizer and sampler state, actors, logs) and resumes from it; the runs of a stack must
+    resume from the same step (runs already finished are skipped). ``callback(step, losses)`` gets
+    per-run ``[K]`` loss tensors (scalars for a single run). Non-finite losses are detected on the
+    device and reported at the next log or checkpoint step, naming the first bad step.
+    """
+    cfgs = [dataclasses.replace(c, fused=True) for c in cfgs]
+    if not cfgs:
+        raise ValueError("train_stack needs at least one TrainConfig")
+    for c in cfgs:
+        c.validate()
+    _check_stackable([c for c in cfgs if c.method != "bc"] or cfgs)
+    _check_stackable([c for c in cfgs if c.method == "bc"] or cfgs)
+    data = _resolve_data(cfgs[0], data)
+    check_precision(cfgs[0].precision, cfgs[0].device)
+    if cfgs[0].num_threads is not None:
+        torch.set_num_threads(int(cfgs[0].num_threads))
+    results: dict[int, TrainResult] = {}
+    groups = [[i for i, c in enumerate(cfgs) if c.method != "bc"], [i for i, c in enumerate(cfgs) if c.method == "bc"]]
+    for idx in groups:
+        if idx:
+            for i, r in zip(idx, _train_group([cfgs[i] for i in idx], data, callback)):
+                results[i] = r
+    return [results[i] for i in range(len(cfgs))]
+
+
+def _train_group(cfgs: list[TrainConfig], data, callback) -> list[TrainResult]:
+    opened = [_open(c, data) for c in cfgs]
+    todo = [o for o in opened if o.start < o.run.cfg.steps]
+    results = {id(o): None for o in opened}
+    if todo:
+        starts = sorted({o.start for o in todo})
+        if len(starts) > 1:
+            raise ValueError(
+                f"the runs of a stack stopped at different steps {starts}; resume them one by one "
+                "(train_seeds(..., vectorized=False)) or give the stack fresh run_dirs"
+            )
+        for o, res in zip(todo, _train_stacked(todo, callback)):
+            results[id(o)] = res
     out = []
-    for s in seeds:
-        c = dataclasses.replace(cfg, seed=s, run_dir=str(Path(cfg.run_dir) / f"seed_{s}"))
-        out.append(train(c, data, **kw))
+    for o in opened:
+        if results[id(o)] is None:  # finished earlier: nothing to do
+            run = o.run
+            actor_path = save_actor(run.actor, o.run_dir / "actor.pt", metadata=_actor_meta(run, o.start))
+            results[id(o)] = TrainResult(run_dir=o.run_dir, step=o.start, actor_path=actor_path, resumed_from=o.start)
+        out.append(results[id(o)])
+    return out
+
+
+def _train_stacked(opened: list[_Opened], callback) -> list[TrainResult]:
+    runs = [o.run for o in opened]
+    cfg = runs[0].cfg
+    K = len(runs)
+    start = opened[0].start
+    engine = StackedIQL.from_runs(runs)
+    store = FusedData.from_run(runs[0])
+    sampler = StackedSampler.from_runs(runs, store)
+    if start:
+        states = []
+        for k, o in enumerate(opened):
+            fz = o.ckpt.get("fused")
+            if fz is None:
+                raise ValueError(f"{o.last_good} holds no fused state (written with fused=False); use another run_dir")
+            engine.load_params(k, o.run.loss)
+            engine.load_run_state(k, fz["optim"])
+            states.append(fz["sampler"])
+        sampler.load_state_dict(states)
+        engine.step_count.fill_(start)
+    loggers = [_make_logger(o.run.cfg, o.run_dir) for o in opened]
+    last_good = [o.last_good for o in opened]
+    ckpt_every = cfg.checkpoint_every * cfg.steps_per_epoch
+    histories: list[list[dict[str, float]]] = [[] for _ in runs]
+    sums: dict[str, torch.Tensor] = {}
+    n_in_window, t_window = 0, time.perf_counter()
+
+    def check():
+        bad = engine.check_finite()
+        if bad is not None:
+            name, k, s = bad
+            where = str(last_good[k]) if last_good[k] is not None else "none (no checkpoint written yet)"
+            raise FloatingPointError(
+                f"{name} is not finite at step {s} in {opened[k].run_dir}: training stopped; "
+                f"last good checkpoint: {where}"
+            )
+
+    def sync():
+        for k, run in enumerate(runs):
+            engine.write_back(k, run.loss)
+
+    from tqdm.auto import tqdm
+
+    names = ", ".join(f"{r.cfg.method}/{r.cfg.seed}" for r in runs)
+    bar = tqdm(total=cfg.steps, initial=start, disable=not cfg.progress, desc=f"stack of {K} [{names}]"[:80])
+    step = start
+    try:
+        while step < cfg.steps:
+            mix, act = sampler.sample()
+            losses = engine.step(mix, act)
+            if mix is not None:
+                losses["col_rows"] = sampler.last_col_count
+            losses.pop("entropy", None)
+            step += 1
+            bar.update(1)
+            for k, v in losses.items():
+                sums[k] = sums[k] + v if k in sums else v.clone()
+            n_in_window += 1
+            if callback is not None:
+                callback(step, {k: v[0] for k, v in losses.items()} if K == 1 else losses)
+            log_now = step % cfg.log_every == 0 or step == cfg.steps
+            ckpt_now = step % ckpt_every == 0 or step == cfg.steps
+            if log_now or ckpt_now:
+                check()
+                sync()
+            if log_now:
+                dt = time.perf_counter() - t_window
+                means = {k: (v / n_in_window).tolist() for k, v in sums.items()}
+                for k, run in enumerate(runs):
+                    row = {name: float(vals[k]) for name, vals in means.items()}
+                    row.update(diagnostics(run))
+                    row["updates_per_s"] = n_in_window / max(dt, 1e-9)  # steps/s of each run of the stack
+                    row["stack_size"] = float(K)
+                    row["step"] = float(step)
+                    histories[k].append(row)
+                    if loggers[k] is not None:
+                        for name, v in row.items():
+                            if name != "step":
+                                loggers[k].log_scalar(name, v, step=step)
+                r0 = histories[0][-1]
+                bar.set_postfix({k: f"{r0[k]:.3g}" for k in ("loss_actor", "loss_qvalue", "v_col") if k in r0})
+                sums, n_in_window, t_window = {}, 0, time.perf_counter()
+            if ckpt_now:
+                for k, o in enumerate(opened):
+                    extra = {"fused": {"optim": engine.state_dict(k), "sampler": sampler.state_dict()[k]}}
+                    last_good[k] = _save_checkpoint(o.run, o.run_dir, step, extra)
+    finally:
+        bar.close()
+    out = []
+    for k, o in enumerate(opened):
+        actor_path = save_actor(o.run.actor, o.run_dir / "actor.pt", metadata=_actor_meta(o.run, step))
+        out.append(
+            TrainResult(run_dir=o.run_dir, step=step, actor_path=actor_path, history=histories[k], resumed_from=start)
+        )
     return out
 
 
