@@ -11,8 +11,16 @@ Every setting is a field of :class:`fanav_trl.learn.training.TrainConfig` (defau
 Table II -- Adam 3e-4 for actor, Q and V, batch 256, 300k steps of 1000 per epoch, checkpoint every
 10 epochs, 2 critics, max weight 100, gamma 0.99, expectile 0.7, temperature 1.0, l2 TD loss,
 soft target update 0.005, collision share rho = 0.015 for IQL-CA). ``seeds=a,b,c`` trains one run
-per seed under ``<run_dir>/seed_<s>`` (one after another). The action bounds default to the
-dataset's robot profile (``envs/robots/<robot>.yaml``, named in the dataset's metadata).
+per seed under ``<run_dir>/seed_<s>``, all seeds side by side in one process by default
+(``vectorized=true``: the fused update on stacked parameters, each run with its own data order,
+target nets and optimizer state; ``vectorized=false`` trains them one after another). The action
+bounds default to the dataset's robot profile (``envs/robots/<robot>.yaml``, named in the dataset's
+metadata).
+
+Speed: this recipe uses the fused update (:mod:`fanav_trl.learn.fused`) unless ``fused=false`` is
+given (the library's ``TrainConfig`` keeps the reference update as its default). ``precision=bf16``
+runs the network passes in bfloat16 autocast (CPUs with AVX512-BF16/AMX, or a GPU); ``compile=true``
+wraps the loss phases in ``torch.compile`` (off by default: see ``bench/train_throughput.py``).
 
 Output: ``<run_dir>/config.json``, ``checkpoints/``, ``actors/actor_<step>.pt``, ``actor.pt`` (final
 policy; load it with :func:`fanav_trl.learn.models.load_actor`), ``logs/`` (CSV of the losses,
@@ -39,7 +47,9 @@ from fanav_trl.learn.training import TrainConfig, train, train_seeds  # noqa: E4
 
 
 def parse_cli(argv: list[str]) -> tuple[TrainConfig, list[int] | None]:
-    """``config=<yaml>`` (optional, applied first), then ``key=value`` overrides, ``seeds=a,b,c``."""
+    """``config=<yaml>`` (optional, applied first), then ``key=value`` overrides, ``seeds=a,b,c``.
+
+    ``vectorized=`` is read by :func:`main` (see :func:`vectorized_flag`), not here."""
     fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
     values: dict = {}
     seeds = None
@@ -53,6 +63,7 @@ def parse_cli(argv: list[str]) -> tuple[TrainConfig, list[int] | None]:
             loaded = yaml.safe_load(Path(v).read_text()) or {}
             if not isinstance(loaded, dict):
                 raise SystemExit(f"{v}: a training config file must be a mapping of TrainConfig fields")
+            loaded.pop("vectorized", None)
             for kk in loaded:
                 if kk not in fields and kk != "seeds":
                     raise SystemExit(f"{v}: unknown setting {kk!r}; known keys: {sorted(fields)}")
@@ -60,13 +71,15 @@ def parse_cli(argv: list[str]) -> tuple[TrainConfig, list[int] | None]:
             values.update(loaded)
     default = TrainConfig()
     for k, v in pairs:
-        if k == "config":
+        if k in ("config", "vectorized"):
             continue
         if k == "seeds":
             seeds = [x for x in v.split(",") if x]
             continue
         if k not in fields:
-            raise SystemExit(f"unknown setting {k!r}; known keys: {sorted(fields)} and seeds, config")
+            raise SystemExit(
+                f"unknown setting {k!r}; known keys: {sorted(fields)} and seeds, vectorized, config"
+            )
         cur = getattr(default, k)
         try:
             if isinstance(cur, bool):
@@ -118,18 +131,41 @@ def robot_bounds(dataset: str | None, explicit: set[str]) -> dict:
     return {"action_low": (prof.v_min, -prof.w_max), "action_high": (prof.v_max, prof.w_max)}
 
 
+def vectorized_flag(argv: list[str]) -> bool:
+    """``vectorized=true|false`` from the command line (or the YAML given by ``config=``); default true."""
+    value = True
+    for arg in argv:
+        k, _, v = arg.partition("=")
+        if k == "config":
+            loaded = yaml.safe_load(Path(v).read_text()) or {}
+            if isinstance(loaded, dict) and "vectorized" in loaded:
+                value = bool(loaded["vectorized"])
+        elif k == "vectorized":
+            if v.lower() not in ("1", "0", "true", "false", "yes", "no"):
+                raise SystemExit(f"setting vectorized={v!r}: expected true or false")
+            value = v.lower() in ("1", "true", "yes")
+    return value
+
+
 def main(argv: list[str] | None = None):
     argv = sys.argv[1:] if argv is None else argv
     cfg, seeds = parse_cli(argv)
+    vectorized = vectorized_flag(argv)
     explicit = {a.split("=", 1)[0] for a in argv}
+    for a in argv:  # settings given through config=<yaml> count as explicit too
+        if a.startswith("config="):
+            loaded = yaml.safe_load(Path(a.split("=", 1)[1]).read_text()) or {}
+            explicit |= set(loaded)
+    if "fused" not in explicit:  # the recipe trains with the fused update unless told otherwise
+        cfg = dataclasses.replace(cfg, fused=True)
     bounds = robot_bounds(cfg.dataset, explicit)
     if bounds:
         cfg = dataclasses.replace(cfg, **bounds)
     if cfg.run_dir == TrainConfig.run_dir and "run_dir" not in explicit:
         cfg = dataclasses.replace(cfg, run_dir=f"runs/{cfg.method}" + ("" if seeds else f"_seed{cfg.seed}"))
     try:
-        results = train_seeds(cfg, seeds) if seeds else [train(cfg)]
-    except (ValueError, FloatingPointError, FileNotFoundError) as err:
+        results = train_seeds(cfg, seeds, vectorized=vectorized) if seeds else [train(cfg)]
+    except (ValueError, FloatingPointError, FileNotFoundError, RuntimeError) as err:
         raise SystemExit(f"train.py: {err}") from None
     for r in results:
         last = r.history[-1] if r.history else {}
