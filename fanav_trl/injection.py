@@ -11,8 +11,8 @@ state on, for the rest of the episode, one bad controller drawn at random drives
 * ``noise``  (regime 2): random commands held for bursts of ``burst_len`` steps, forward speed at
   least ``0.5 v_max`` (a driver that has lost it);
 * ``goal``   (regime 3): full speed at the goal, ``w = clip(2 phi, +-w_max)``, ignoring obstacles;
-* ``frozen`` (regime 4): a frozen turn, one constant (v, w) with ``v >= 0.6 v_max``,
-  ``|w| >= 0.3 w_max``, until the end.
+* ``frozen`` (regime 4): a frozen turn, one constant (v, w) with ``v in [0.6, 1] v_max``,
+  ``|w| in [0.1, 0.4] w_max`` (wide circles that meet an obstacle), until the end.
 
 So the critic sees the demonstrator's action and a bad action from the same kind of states (near
 obstacles), while the demonstrator's success data stays clean.  Each step writes ``"regime"``
@@ -133,7 +133,7 @@ class NearMissInjector(TensorDictModuleBase):
         codes = np.array([_MODE_CODE[m] for m in cfg.modes])
         self.mode = np.where(trig, codes[u_mode], self.mode)
         frozen_v = (0.6 + 0.4 * u_act[:, 0]) * self.v_max
-        frozen_w = u_sign * (0.3 + 0.7 * u_act[:, 1]) * self.w_max
+        frozen_w = u_sign * (0.1 + 0.3 * u_act[:, 1]) * self.w_max  # turn radius >= v / w ~ 0.5-3 m
         frozen = np.stack([frozen_v, frozen_w], -1)
         self.held = np.where((trig & (self.mode == 4))[:, None], frozen, self.held)
 

@@ -267,6 +267,6 @@ def test_injector_off_frozen_and_deterministic():
     a = run(1)
     assert torch.equal(a, run(1))  # same seed, same draws
     assert (a == a[0]).all()  # a frozen turn holds one command
-    assert (a[0, :, 0] >= 0.6 * V_MAX - 1e-6).all() and (a[0, :, 1].abs() >= 0.3 * W_MAX - 1e-6).all()
+    assert (a[0, :, 0] >= 0.6 * V_MAX - 1e-6).all() and (a[0, :, 1].abs() >= 0.1 * W_MAX - 1e-6).all()
     with pytest.raises(KeyError, match="InitTracker"):
         off(TensorDict({"observation": torch.ones(1, 40)}, [1]))
