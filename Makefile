@@ -18,7 +18,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 demo: $(STAMP)
-	$(BIN)/python recipes/demo.py
+	$(BIN)/python recipes/compare.py budget=demo
 
 bench: $(STAMP)
 	$(BIN)/python bench/env_throughput.py

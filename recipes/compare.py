@@ -14,11 +14,14 @@ update steps, seeds, tasks per trial, ...); ``key=value`` / ``section.key=value`
 Pipeline (every stage resumes: rerun the same command after a kill):
 
 1. **Data**: ``dataset=<folder>`` reuses a dataset; otherwise ``recipes/collect.py``'s ``run`` collects
-   ``collect.total`` transitions in SEnv1 (success:collision 9:1) into ``data/compare_<name>``.
+   ``collect.total`` transitions in SEnv1 (success:collision 9:1) into ``data/compare_<name>_<hash of
+   the collect settings>`` (so a changed preset never meets an old folder).
    ``collect.policy=auto`` uses the LiDAR demonstrator checkpoint (the first existing path of
    ``demonstrator``) and falls back to the privileged ``PlannerExpert``.
 2. **Training**: ``fanav_trl.learn.training.train_seeds`` for each method and seed, the paper's
-   hyper-parameters, ``train.steps`` updates, into ``runs/compare_<name>/<method>/seed_<s>``.
+   hyper-parameters, ``train.steps`` updates, into ``runs/compare_<name>_<hash>/<method>/seed_<s>``
+   (the hash covers the dataset and every training setting but ``steps``: raising ``train.steps``
+   continues the same runs).
 3. **Selection** (``select``): ``final`` takes each run's last actor; ``validation`` evaluates every
    saved actor snapshot on the *validation* tasks of ``select_rooms`` (``select_tasks`` each) and keeps
    the one with the highest SR (ties: lower CR, then the later step).  The evaluation trials never
@@ -100,7 +103,8 @@ DEFAULTS: dict = {
     "seeds": [0],
     "robot": "turtlebot",
     "collect": {"scenario": "SEnv1", "total": 4000, "exp_ratio": 0.9, "policy": "auto", "seed": 0,
-                "workers": 1, "num_envs": 8, "frames_per_batch": 25, "segment": 2000, "progress": True},
+                "workers": 1, "num_envs": 8, "frames_per_batch": 25, "segment": 2000, "p_arm": 0.2,
+                "progress": True},
     "train": {"steps": 300, "steps_per_epoch": 100, "checkpoint_every": 1, "log_every": 100,
               "batch_size": 256, "ratio": 0.015, "temperature": 1.0, "reward_scale": 1.0,
               "crash_oversample": 1, "hidden": [256, 256], "num_threads": 1, "progress": False, "logger": "csv"},
@@ -227,6 +231,19 @@ def _load_recipe(name: str):
     return mod
 
 
+def _tag(*parts) -> str:
+    """Short hash of settings: folders of different settings never mix (collect and train refuse that)."""
+    return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:8]
+
+
+def run_root_of(cfg: dict, dataset: str) -> Path:
+    """``runs/compare_<name>_<hash of dataset and training settings except steps>`` (more steps resume)."""
+    if cfg["run_root"]:
+        return Path(cfg["run_root"])
+    train = {k: v for k, v in cfg["train"].items() if k not in ("steps", "progress", "num_threads", "log_every")}
+    return Path(f"runs/compare_{Path(cfg['name']).name}_{_tag(str(Path(dataset).resolve()), train, cfg['robot'])}")
+
+
 def stage_data(cfg: dict) -> tuple[str, dict]:
     """The dataset folder (reused or collected) and its metadata."""
     if cfg["dataset"]:
@@ -236,13 +253,13 @@ def stage_data(cfg: dict) -> tuple[str, dict]:
         c = cfg["collect"]
         policy = c["policy"]
         demonstrator = next((p for p in cfg["demonstrator"] if Path(p).is_file()), cfg["demonstrator"][0])
-        path = cfg["data_dir"] or f"data/compare_{cfg['name']}"
+        path = cfg["data_dir"] or f"data/compare_{Path(cfg['name']).name}_{_tag(c, cfg['robot'])}"
         ccfg = collect.CollectConfig(out=path, scenario=c["scenario"], robot=cfg["robot"], policy=policy,
                                      demonstrator=demonstrator, total=int(c["total"]),
                                      exp_ratio=float(c["exp_ratio"]), seed=int(c["seed"]),
                                      workers=int(c["workers"]), num_envs=int(c["num_envs"]),
                                      frames_per_batch=int(c["frames_per_batch"]), segment=int(c["segment"]),
-                                     progress=bool(c["progress"]))
+                                     p_arm=float(c["p_arm"]), progress=bool(c["progress"]))
         collect.run(ccfg)
     meta = json.loads((Path(path) / "metadata.json").read_text())
     return path, meta
@@ -319,10 +336,15 @@ def evaluate_cached(paths: list[Path], kwargs: dict, workers: int = 1) -> list[E
             out[i] = _result_from_json(json.loads(cache.read_text()))
         else:
             todo.append((i, p, cache))
-    if todo:
-        results = evaluate_checkpoints([p for _, p, _ in todo], workers=workers, **kwargs)
-        for (i, _, cache), res in zip(todo, results):
-            cache.write_text(json.dumps(_result_to_json(res)))
+    # one policy at a time unless workers > 1, so that a killed run keeps every finished evaluation
+    chunk = max(1, int(workers))
+    for k in range(0, len(todo), chunk):
+        part = todo[k:k + chunk]
+        results = evaluate_checkpoints([p for _, p, _ in part], workers=workers, **kwargs)
+        for (i, _, cache), res in zip(part, results):
+            tmp = cache.with_suffix(".tmp")
+            tmp.write_text(json.dumps(_result_to_json(res)))
+            tmp.replace(cache)
             out[i] = res
     return out  # type: ignore[return-value]
 
@@ -542,7 +564,7 @@ def run_compare(cfg: dict, argv: list[str]) -> dict:
     t0 = time.time()
     dataset, meta = stage_data(cfg)
     timings["data_s"] = round(time.time() - t0, 1)
-    run_root = Path(cfg["run_root"] or f"runs/compare_{cfg['name']}")
+    run_root = run_root_of(cfg, dataset)
     from fanav_trl.learn.data import load_dataset
 
     data = load_dataset(dataset)
@@ -645,7 +667,7 @@ def run_sweep(cfg: dict, argv: list[str]) -> dict:
     from fanav_trl.learn.data import load_dataset
 
     data = load_dataset(dataset)
-    run_root = Path(cfg["run_root"] or f"runs/compare_{cfg['name']}")
+    run_root = run_root_of(cfg, dataset)
     seeds = list(sw["seeds"] or cfg["seeds"])
     nat = natural_share(meta)
     rows = []

@@ -1,13 +1,14 @@
 # make demo: the whole pipeline in a few minutes on a 2-core machine (numbers mean nothing at this size).
 description: >-
-  Smoke-size run of the paper's experiment: ~4k transitions collected with the PlannerExpert in
-  SEnv1, 300 updates per method, 1 seed, final checkpoints, 3 trials x 10 tasks per room.
+  Smoke-size run of the paper's experiment: 3k transitions (9:1) collected with the PlannerExpert
+  in SEnv1, 300 updates per method, 1 seed, final checkpoints, 3 trials x 10 tasks per room.
 seeds: [0]
 collect:
-  total: 4000
+  total: 3000
   policy: expert        # reproducible from a clean clone (no demonstrator checkpoint needed)
   num_envs: 8
-  segment: 2000
+  segment: 1600
+  p_arm: 0.5            # start with more near-miss branches: the 10% collision rows come in fewer segments
 train:
   steps: 300
   steps_per_epoch: 100
