@@ -21,8 +21,22 @@ key                    shape    meaning
 ``("next", "truncated")``  (1,) step limit reached
 =====================  =======  ===========================================================
 
-Dataset side (``fanav_trl.learn.data``): every transition also carries ``is_exp`` (bool, True
-for rows from D_exp), ``episode`` (int64 episode id) and ``step`` (int64 index in episode).
+Dataset side (``fanav_trl.learn.data``), one row per transition; per-row scalars have shape (1,):
+
+=============================  =============================================================
+``is_exp``                     bool, True for rows of D_exp (set again by RatioReplayBuffer)
+``episode``                    int64 global episode id
+``step``                       int64 index of the transition in its episode
+``regime``                     int64 collection regime of the episode (0 clean, 1 armed but not
+                               triggered, 2 noise burst, 3 drive-at-goal, 4 frozen turn)
+``injected``                   bool, this action came from an injected bad controller
+``pose``, ``goal``             as above (kept for plots and diagnostics; never a policy input)
+``("next", "observation")``    the observation after the step; also ``("next", "pose")``,
+                               ``("next", "success")``, ``("next", "collision")``,
+                               ``("next", "reward")``, ``("next", "terminated")``,
+                               ``("next", "truncated")``, ``("next", "done")``
+``scan``                       only when collected with ``keep_scan=True`` (1080 floats a row)
+=============================  =============================================================
 """
 
 OBSERVATION = "observation"
