@@ -474,6 +474,21 @@ def paired_rows(evals: dict, rooms: list[str], n_boot: int) -> list[dict]:
     return rows
 
 
+def resolution_note(ours: dict, rooms: list[str], n_per_room: int, shape: str, rows: list[dict]) -> str:
+    """What difference this budget can resolve: the 95% half-width of a difference between two policies'
+    Overall SR at the observed mean SR, if their episodes were independent (pairing on tasks narrows it
+    when the methods fail on the same tasks; seed-to-seed spread widens it)."""
+    p = np.mean([[ours[m][r]["SR"][0] / 100 for r in rooms] for m in ours], axis=0)  # per room, over methods
+    var = np.mean(2 * p * (1 - p) / n_per_room) / len(rooms)
+    hw = 100 * 1.96 * math.sqrt(var)
+    widths = [0.5 * (r["hi"] - r["lo"]) for r in rows if r["room"] == "Overall" and r["metric"] == "SR"]
+    paired = f"; the paired intervals above were ±{np.median(widths):.1f} points (median) wide" if widths else ""
+    return (f"Resolution: with {shape} ({n_per_room} episodes per room and method), two policies' Overall SR "
+            f"must differ by about {hw:.1f} points to be told apart at 95% if their episodes were independent "
+            f"(binomial, at the observed SR){paired}.  Seed-to-seed spread adds to this; with one seed it "
+            f"cannot be estimated.")
+
+
 def write_paired(folder: Path, rows: list[dict], rooms: list[str], note: str) -> str:
     with open(folder / "paired.csv", "w") as f:
         f.write("method,baseline,room,metric,diff_pp,lo_pp,hi_pp\n")
@@ -590,11 +605,10 @@ def run_compare(cfg: dict, argv: list[str]) -> dict:
     md_ours = format_table(ours, title=f"Ours ({cfg['name']}: {shape}; mean ± population std over seeds x trials)")
     md_both = format_table(both, title="Ours beside the paper's Table III")
     ci = ci_table(evals, rooms, int(cfg["n_boot"]))
-    md_ci = write_ci(folder, ci, f"Ours with 95% bootstrap intervals (seeds, then trials within seeds); {shape}")
+    md_ci = write_ci(folder, ci, f"Ours with 95% bootstrap intervals (seeds, then the tasks of every trial, "
+                                 f"resampled); {shape}")
     prow = paired_rows(evals, rooms, int(cfg["n_boot"]))
-    halfw = [0.5 * (r["hi"] - r["lo"]) for r in prow if r["room"] == "Overall"]
-    note = (f"With this budget ({shape}) the Overall paired intervals are ±{np.mean(halfw):.1f} pp wide on "
-            f"average: smaller differences are not resolved." if halfw else "")
+    note = resolution_note(ours, rooms, k * int(e["trials"]) * int(e["tasks"]), shape, prow)
     md_paired = write_paired(folder, prow, rooms, note) if prow else ""
     fig = save_figure(folder, cfg, evals)
 
