@@ -13,6 +13,15 @@ Rates follow the paper's Table III:
 * ``Overall``: the mean of the rooms' means, with the mean of the rooms' stds as its +-
   (BC SR: (93.33 + 84.67 + 68.67) / 3 = 82.22, +- (1.89 + 3.77 + 6.18) / 3 = 3.95).
 
+Finished robots cost nothing (``skip_finished=True``): after a robot's first ``done`` the policy is
+not run on it, it gets the zero command and no LiDAR rays are cast for it (rays are ~85% of a step's
+cost); the running robots' episodes are bit-identical either way.
+
+Also here: :func:`find_checkpoints` (an actor ``.pt`` or a run folder's ``actor.pt`` /
+``seed_*/actor.pt``), :func:`load_policy`, :func:`evaluate_checkpoints` (optionally in processes),
+and the paper-shaped tables (:func:`write_table`, :func:`read_table`, :func:`format_table`).
+Bootstrap intervals and paired differences live in :mod:`fanav_trl.stats`.
+
 Example::
 
     >>> from fanav_trl import Evaluator, PlannerExpert
