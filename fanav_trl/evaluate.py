@@ -58,6 +58,9 @@ __all__ = [
     "write_table",
     "check_observation_layout",
     "outcome_names",
+    "find_checkpoints",
+    "load_policy",
+    "evaluate_checkpoints",
 ]
 
 METRICS = ("SR", "CR", "TR")
