@@ -20,7 +20,9 @@ metadata).
 Speed: this recipe uses the fused update (:mod:`fanav_trl.learn.fused`) unless ``fused=false`` is
 given (the library's ``TrainConfig`` keeps the reference update as its default). ``precision=bf16``
 runs the network passes in bfloat16 autocast (CPUs with AVX512-BF16/AMX, or a GPU); ``compile=true``
-wraps the loss phases in ``torch.compile`` (off by default: see ``bench/train_throughput.py``).
+wraps the loss phases in ``torch.compile``: on by default for runs of >= 20k steps (building the
+graphs takes about a minute on this 2-core machine, repaid after a few thousand updates), off for
+shorter runs and in the library's ``TrainConfig`` (tests, smoke runs); see ``bench/train_throughput.py``.
 
 Output: ``<run_dir>/config.json``, ``checkpoints/``, ``actors/actor_<step>.pt``, ``actor.pt`` (final
 policy; load it with :func:`fanav_trl.learn.models.load_actor`), ``logs/`` (CSV of the losses,
@@ -44,6 +46,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import yaml  # noqa: E402
 
 from fanav_trl.learn.training import TrainConfig, train, train_seeds  # noqa: E402
+
+# runs at least this long get torch.compile unless compile= is given (building takes ~1 min on 2 cores)
+COMPILE_FROM_STEPS = 20_000
 
 
 def parse_cli(argv: list[str]) -> tuple[TrainConfig, list[int] | None]:
@@ -158,6 +163,8 @@ def main(argv: list[str] | None = None):
             explicit |= set(loaded)
     if "fused" not in explicit:  # the recipe trains with the fused update unless told otherwise
         cfg = dataclasses.replace(cfg, fused=True)
+    if "compile" not in explicit and cfg.fused and cfg.steps >= COMPILE_FROM_STEPS:
+        cfg = dataclasses.replace(cfg, compile=True)  # ~1 min to build, repaid within a few thousand steps
     bounds = robot_bounds(cfg.dataset, explicit)
     if bounds:
         cfg = dataclasses.replace(cfg, **bounds)

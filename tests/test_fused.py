@@ -192,9 +192,9 @@ def test_bf16_tracks_fp32_or_refuses_clearly(data, monkeypatch):
         for name in ("loss_value", "loss_qvalue", "loss_actor"):
             m32 = sum(r[name] for r in h32[-50:]) / 50
             m16 = sum(r[name] for r in h16[-50:]) / 50
-            # last-50-step mean losses within 3% (measured: 0.01-0.7%; bf16 keeps ~3 significant digits per pass)
+            # last-50-step mean losses within 3% (measured: 0.01-0.7%; bf16 keeps ~3 significant digits)
             assert m16 == pytest.approx(m32, rel=0.03, abs=1e-4), name
-        # final V on exp / col / pre-crash states and target Q on crash transitions within 0.05 (measured < 0.002)
+        # final V (exp, col, pre-crash states) and target Q on crashes within 0.05 (measured < 0.002)
         for name in ("v_exp", "v_col", "v_precrash", "q_crash"):
             assert abs(d16[name] - d32[name]) < 0.05, (name, d16[name], d32[name])
         # both learn: V ranks collision states below success states

@@ -33,7 +33,8 @@ Examples:
     >>> from fanav_trl.learn.fused import StackedIQL, StackedSampler, FusedData
     >>> from fanav_trl.learn.training import TrainConfig, _Run, synthetic_rows
     >>> data = {"exp": synthetic_rows(20, "exp"), "col": synthetic_rows(5, "col", seed=1)}
-    >>> cfgs = [TrainConfig(method="iql_ca", seed=s, hidden=(32, 32), batch_size=16, ratio=0.1) for s in (0, 1)]
+    >>> small = dict(hidden=(32, 32), batch_size=16, ratio=0.1)
+    >>> cfgs = [TrainConfig(method="iql_ca", seed=s, **small) for s in (0, 1)]
     >>> runs = [_Run(c, data, torch.device("cpu")) for c in cfgs]
     >>> engine = StackedIQL.from_runs(runs)
     >>> store = FusedData.from_run(runs[0])
@@ -125,7 +126,7 @@ def mlp(params: Sequence[Tensor], x: Tensor) -> Tensor:
     for i in range(n):
         x = torch.baddbmm(params[2 * i + 1], x, params[2 * i])
         if i < n - 1:
-            x = torch.relu(x)
+            x = torch.relu_(x)  # in place: baddbmm's backward does not need its output
     return x
 
 
@@ -245,9 +246,15 @@ class FusedData:
         """The storage of a :class:`fanav_trl.learn.training._Run` (its exp rows and training col rows)."""
         cfg = run.cfg
         return cls(
-            run.exp_td, run.col_td, low=cfg.action_low, high=cfg.action_high, a_lo=run.a_lo.cpu(),
-            a_hi=run.a_hi.cpu(), reward_scale=cfg.reward_scale, device=run.device,
-        )  # fmt: skip
+            run.exp_td,
+            run.col_td,
+            low=cfg.action_low,
+            high=cfg.action_high,
+            a_lo=run.a_lo.cpu(),
+            a_hi=run.a_hi.cpu(),
+            reward_scale=cfg.reward_scale,
+            device=run.device,
+        )
 
     def batch(self, idx: Tensor, is_exp: Tensor) -> Batch:
         """Gather rows ``idx [K, B]`` (indices into ``rows``) into a :class:`Batch`."""
@@ -336,8 +343,14 @@ class StackedSampler:
     def from_runs(cls, runs, store: FusedData) -> StackedSampler:
         """Ratios and seeds of training ``_Run`` objects (see :func:`run_ratios`)."""
         crit, act = zip(*(run_ratios(r.cfg, store.n_exp, store.n_col) for r in runs))
-        return cls(store, list(crit), list(act), runs[0].cfg.batch_size, [r.cfg.seed * 1000 + 21 for r in runs],
-                   rounding=runs[0].cfg.rounding)  # fmt: skip
+        return cls(
+            store,
+            list(crit),
+            list(act),
+            runs[0].cfg.batch_size,
+            [r.cfg.seed * 1000 + 21 for r in runs],
+            rounding=runs[0].cfg.rounding,
+        )
 
     def _draw(self, name: str, u: Tensor) -> tuple[Tensor, Tensor]:
         B, n_exp, n_col = self.B, self.store.n_exp, max(self.store.n_col, 1)
@@ -426,8 +439,10 @@ class StackedIQL:
         self.K = len(actor_params)
         self.critic = value_params is not None
         if loss_function != "l2":
-            raise ValueError(f"the fused update implements loss_function='l2' only (got {loss_function!r}); "
-                             "use fused=False for other TD losses")  # fmt: skip
+            raise ValueError(
+                f"the fused update implements loss_function='l2' only (got {loss_function!r}); "
+                "use fused=False for other TD losses"
+            )
         self.autocast_dtype = check_precision(precision, self.device)
         self.precision = precision
         self.gamma, self.expectile, self.beta = float(gamma), float(expectile), float(temperature)
@@ -461,7 +476,7 @@ class StackedIQL:
     # ---------------------------------------------------------------- construction from _Run objects
     @classmethod
     def from_runs(cls, runs, *, precision: str | None = None, compile: bool | None = None) -> StackedIQL:
-        """An engine over the networks of training ``_Run`` objects (same hidden sizes and hyperparameters)."""
+        """An engine over the networks of training ``_Run`` objects (same sizes and hyperparameters)."""
         cfg = runs[0].cfg
         crit = [r.cfg.method != "bc" for r in runs]
         if len(set(crit)) > 1:
@@ -477,12 +492,20 @@ class StackedIQL:
                 target_q_params=[_flat(r.loss.target_qvalue_network_params) for r in runs],
             )
         return cls(
-            [_flat(r.loss.actor_network_params) for r in runs], **kw,
-            mask_by_exp=[r.cfg.method == "iql_ca" for r in runs], **ext, gamma=cfg.gamma, expectile=cfg.expectile,
-            temperature=cfg.temperature, tau=cfg.tau, lr=cfg.lr, loss_function=cfg.loss_function,
+            [_flat(r.loss.actor_network_params) for r in runs],
+            **kw,
+            mask_by_exp=[r.cfg.method == "iql_ca" for r in runs],
+            **ext,
+            gamma=cfg.gamma,
+            expectile=cfg.expectile,
+            temperature=cfg.temperature,
+            tau=cfg.tau,
+            lr=cfg.lr,
+            loss_function=cfg.loss_function,
             precision=getattr(cfg, "precision", "fp32") if precision is None else precision,
-            compile=getattr(cfg, "compile", False) if compile is None else compile, device=runs[0].device,
-        )  # fmt: skip
+            compile=getattr(cfg, "compile", False) if compile is None else compile,
+            device=runs[0].device,
+        )
 
     def write_back(self, k: int, loss) -> None:
         """Copy run ``k``'s parameters (and target Q) into its TorchRL loss module, in place."""
@@ -517,7 +540,7 @@ class StackedIQL:
         return out
 
     def load_run_state(self, k: int, sd: dict) -> None:
-        """Restore run ``k``'s optimizer state written by :meth:`state_dict` (parameters come via the loss)."""
+        """Restore run ``k``'s optimizer state from :meth:`state_dict` (parameters come via the loss)."""
         for name, opt in self.opt.items():
             src = sd.get(name)
             if src is None:
@@ -659,9 +682,16 @@ class StackedIQL:
             self._track("loss_qvalue", lq)
         mask = act.is_exp | ~self.mask_by_exp
         la, ent = self._run_phase(
-            "actor", self.actor, self.q_target if self.critic else None, act.sa, act.obs, act.u, act.logdet, mask,
+            "actor",
+            self.actor,
+            self.q_target if self.critic else None,
+            act.sa,
+            act.obs,
+            act.u,
+            act.logdet,
+            mask,
             v_actor,
-        )  # fmt: skip
+        )
         self._opt_step(self.opt["actor"], la)
         self._track("loss_actor", la)
         out["loss_actor"] = la.detach()

@@ -1,0 +1,344 @@
+"""Training throughput: updates/s of stock TorchRL IQL vs the fused and vectorised updates, in one run.
+
+Usage::
+
+    python bench/train_throughput.py                         # cpu (or cuda if present), 2 threads
+    python bench/train_throughput.py device=cpu threads=1 seconds=2 rounds=3 ks=5,20
+    python bench/train_throughput.py compile=1               # also time torch.compile (slow to build)
+
+All rows use the same data (synthetic navigation-like rows, obs 40, actions 2) and sizes (256x256
+ReLU MLPs, batch 256, twin Q), and each includes its own batch sampling:
+
+(a)  stock ``torchrl.objectives.IQLLoss`` updated as TorchRL's ``iql_offline.py`` does it: one
+     ``TensorDictReplayBuffer.sample()``, ``loss(td)``, ``(actor + value + q).backward()``, grouped
+     Adam step, ``SoftUpdate``; one batch for all three losses (its FLOPs are counted for that);
+(a') the reference Algorithm-1 update of :func:`fanav_trl.learn.training._update` (RatioReplayBuffer
+     critic batch at rho = 0.015, separate actor batch);
+(b)  the fused single-run update (:mod:`fanav_trl.learn.fused`), float32 and bf16 autocast;
+(c)  K runs stacked (K from ``ks``; aggregate updates/s = K x steps/s), float32 and bf16;
+(d)  d3rlpy's IQL (``fit`` on the same rows) if d3rlpy is importable, else the reason it is skipped.
+
+Each row is measured in ``rounds`` short rounds of ``seconds`` each, interleaved with the other rows
+(so load changes on a shared machine hit all rows alike); the median round is reported, as
+updates/s and as a ratio to (a). FLOPs per update are counted from the layer sizes (matmuls only:
+forward, weight and input gradients) and turned into achieved GFLOP/s, against a matmul ceiling
+measured in the same run (fp32 and bf16; one large ``mm`` and the ``bmm`` shape the updates use).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from fanav_trl.learn import fused as F  # noqa: E402
+from fanav_trl.learn.training import TrainConfig, _Run, _update, synthetic_rows  # noqa: E402
+
+OBS, HIDDEN, BATCH = 40, (256, 256), 256
+
+
+def parse(argv):
+    opts = {
+        "device": "cuda" if torch.cuda.is_available() else "cpu",
+        "threads": 2,
+        "seconds": 2.0,
+        "rounds": 3,
+        "ks": "5,20",
+        "compile": 0,
+        "d3rlpy_steps": 300,
+    }
+    for a in argv:
+        k, _, v = a.partition("=")
+        if k not in opts:
+            raise SystemExit(f"unknown option {k!r}; known: {sorted(opts)}")
+        opts[k] = type(opts[k])(v) if not isinstance(opts[k], str) else v
+    opts["ks"] = [int(x) for x in str(opts["ks"]).split(",") if x]
+    return opts
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def make_data(seed=0):
+    exp = synthetic_rows(2500, "exp", obs_dim=OBS, length=8, seed=seed)  # 20,000 rows
+    col = synthetic_rows(280, "col", obs_dim=OBS, length=8, seed=seed + 1, first_episode=10**6)  # 2,240
+    return {"exp": exp, "col": col}
+
+
+# ----------------------------------------------------------------------------------- candidates
+
+
+def stock_iql(data, device):
+    """TorchRL's own IQL update (iql_offline.py), on the union of the rows."""
+    from tensordict import TensorDict  # noqa: F401
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.objectives import IQLLoss, SoftUpdate, group_optimizers
+
+    from fanav_trl.learn.models import make_actor, make_qvalue, make_value
+
+    rows = torch.cat([data["exp"], data["col"]], 0).exclude("episode", "step")
+    cfg = TrainConfig()
+    span = torch.tensor(cfg.action_high) - torch.tensor(cfg.action_low)
+    rows["action"] = torch.clamp(
+        rows["action"],
+        torch.tensor(cfg.action_low) + 1e-3 * span,
+        torch.tensor(cfg.action_high) - 1e-3 * span,
+    )
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(rows.shape[0]), batch_size=BATCH)
+    rb.extend(rows)
+    torch.manual_seed(0)
+    actor = make_actor(OBS, cfg.action_low, cfg.action_high, HIDDEN)
+    loss = IQLLoss(
+        actor,
+        make_qvalue(OBS, 2, HIDDEN),
+        make_value(OBS, HIDDEN),
+        num_qvalue_nets=2,
+        loss_function="l2",
+        temperature=1.0,
+        expectile=0.7,
+    ).to(device)
+    loss.make_value_estimator(gamma=0.99)
+    updater = SoftUpdate(loss, tau=0.005)
+    opts = [
+        torch.optim.Adam(list(p.flatten_keys().values()), lr=3e-4)
+        for p in (loss.actor_network_params, loss.qvalue_network_params, loss.value_network_params)
+    ]
+    optimizer = group_optimizers(*opts)
+
+    def step():
+        td = rb.sample().to(device)
+        optimizer.zero_grad(set_to_none=True)
+        info = loss(td)
+        (info["loss_actor"] + info["loss_value"] + info["loss_qvalue"]).backward()
+        optimizer.step()
+        updater.step()
+        return info.detach()
+
+    # one batch: actor fwd+bwd, target twin Q twice (actor, value loss), V fwd (actor), V fwd+bwd,
+    # V(s') fwd, twin Q fwd+bwd
+    aw, vw, qw = [OBS, *HIDDEN, 4], [OBS, *HIDDEN, 1], [OBS + 2, *HIDDEN, 1]
+    fl = (
+        F.mlp_flops(aw, BATCH, True)
+        + 2 * 2 * F.mlp_flops(qw, BATCH)
+        + F.mlp_flops(vw, BATCH)
+        + F.mlp_flops(vw, BATCH, True)
+        + F.mlp_flops(vw, BATCH)
+        + 2 * F.mlp_flops(qw, BATCH, True)
+    )
+    return step, 1, fl
+
+
+def reference_update(data, device):
+    cfg = TrainConfig(method="iql_ca", progress=False, device=str(device))
+    run = _Run(cfg, data, device)
+    counter = [0]
+
+    def step():
+        counter[0] += 1
+        return _update(run, counter[0])
+
+    eng = F.StackedIQL.from_runs([run])
+    return step, 1, eng.flops_per_step(BATCH)
+
+
+def fused_stack(data, device, k, precision, compile_=False):
+    methods = ("iql_ca", "iql_so", "iql_dm")
+    cfgs = [
+        TrainConfig(method=methods[i % 3] if k > 1 else "iql_ca", seed=i, progress=False, device=str(device))
+        for i in range(k)
+    ]
+    runs = [_Run(c, data, device) for c in cfgs]
+    eng = F.StackedIQL.from_runs(runs, precision=precision, compile=compile_)
+    sampler = F.StackedSampler.from_runs(runs, F.FusedData.from_run(runs[0]))
+
+    def step():
+        return eng.step(*sampler.sample())
+
+    return step, k, eng.flops_per_step(BATCH)
+
+
+def d3rlpy_iql(data, steps):
+    try:
+        import d3rlpy
+    except ImportError as err:
+        return None, f"d3rlpy not importable ({err}); pip install -e .[bench] in an env where it fits"
+    import numpy as np
+    from d3rlpy.logging import NoopAdapterFactory
+    from d3rlpy.models.encoders import VectorEncoderFactory
+
+    rows = torch.cat([data["exp"], data["col"]], 0)
+    term = rows["next", "terminated"].reshape(-1).numpy().astype(np.float32)
+    ds = d3rlpy.dataset.MDPDataset(
+        observations=rows["observation"].numpy(),
+        actions=rows["action"].numpy(),
+        rewards=rows["next", "reward"].reshape(-1).numpy(),
+        terminals=term,
+    )
+    enc = VectorEncoderFactory(hidden_units=list(HIDDEN))
+    algo = d3rlpy.algos.IQLConfig(
+        batch_size=BATCH,
+        actor_learning_rate=3e-4,
+        critic_learning_rate=3e-4,
+        expectile=0.7,
+        weight_temp=1.0,
+        max_weight=100.0,
+        n_critics=2,
+        tau=0.005,
+        gamma=0.99,
+        actor_encoder_factory=enc,
+        critic_encoder_factory=enc,
+        value_encoder_factory=enc,
+    ).create(device="cpu:0")
+    kw = dict(
+        n_steps_per_epoch=steps, show_progress=False, logger_adapter=NoopAdapterFactory(), save_interval=10**9
+    )
+    with contextlib.redirect_stdout(io.StringIO()):  # d3rlpy logs every epoch to stdout
+        algo.fit(ds, n_steps=20, **dict(kw, n_steps_per_epoch=20))  # build + warm up
+        t = time.perf_counter()
+        algo.fit(ds, n_steps=steps, **kw)
+        rate = steps / (time.perf_counter() - t)
+    return rate, f"d3rlpy {d3rlpy.__version__} fit() on the same rows, its own sampler, {steps} steps"
+
+
+# ----------------------------------------------------------------------------------- measurement
+
+
+def matmul_ceiling(device):
+    out = {}
+    for name, dt in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+        if dt == torch.bfloat16 and not F.bf16_supported(device)[0]:
+            continue
+        for shape in ("mm2048", "bmm20x256"):
+            if shape == "mm2048":
+                a, b = (torch.randn(2048, 2048, device=device, dtype=dt) for _ in range(2))
+                fn, fl = (lambda a=a, b=b: torch.mm(a, b)), 2 * 2048**3
+            else:
+                a, b = (torch.randn(20, 256, 256, device=device, dtype=dt) for _ in range(2))
+                fn, fl = (lambda a=a, b=b: torch.bmm(a, b)), 20 * 2 * 256**3
+            for _ in range(3):
+                fn()
+            best = 0.0
+            for _ in range(5):
+                sync(device)
+                t, n = time.perf_counter(), 0
+                while time.perf_counter() - t < 0.3:
+                    fn()
+                    n += 1
+                sync(device)
+                best = max(best, n * fl / (time.perf_counter() - t) / 1e9)
+            out[f"{name}_{shape}"] = best
+    return out
+
+
+def timed(step, device, seconds, min_steps=3):
+    sync(device)
+    t, n = time.perf_counter(), 0
+    while n < min_steps or time.perf_counter() - t < seconds:
+        out = step()
+        n += 1
+    if isinstance(out, dict):
+        for v in out.values():
+            if isinstance(v, torch.Tensor):
+                v.sum().item()  # the asynchronous losses are really computed
+                break
+    sync(device)
+    return n / (time.perf_counter() - t)
+
+
+def main(argv=None):
+    o = parse(sys.argv[1:] if argv is None else argv)
+    device = torch.device(o["device"])
+    if device.type == "cpu":
+        torch.set_num_threads(o["threads"])
+    bf16_ok, why = F.bf16_supported(device)
+    print(
+        f"device {device} ({torch.cuda.get_device_name(device) if device.type == 'cuda' else 'CPU'}), "
+        f"torch {torch.__version__}, threads {torch.get_num_threads()}, bf16: {bf16_ok} ({why})"
+    )
+    print(
+        f"sizes: obs {OBS}, MLPs {HIDDEN}, batch {BATCH}, twin Q; "
+        f"{o['rounds']} rounds x {o['seconds']} s per row"
+    )
+    data = make_data()
+    rows = {
+        "(a)  stock TorchRL IQLLoss": stock_iql(data, device),
+        "(a') reference Algorithm-1 update": reference_update(data, device),
+        "(b)  fused, fp32": fused_stack(data, device, 1, "fp32"),
+    }
+    precisions = ["fp32"] + (["bf16"] if bf16_ok else [])
+    if bf16_ok:
+        rows["(b)  fused, bf16"] = fused_stack(data, device, 1, "bf16")
+    else:
+        print(f"(b) bf16 skipped: {why}")
+    for k in o["ks"]:
+        for p in precisions:
+            rows[f"(c)  K={k} stacked, {p}"] = fused_stack(data, device, k, p)
+    compile_note = None
+    if o["compile"]:
+        t = time.perf_counter()
+        step, k, fl = fused_stack(data, device, 1, "fp32", compile_=True)
+        for _ in range(3):
+            step()
+        sync(device)
+        compile_note = time.perf_counter() - t
+        rows["(b)  fused, fp32, torch.compile"] = (step, k, fl)
+    for step, _, _ in rows.values():  # warm-up (allocator, oneDNN kernels, autocast caches)
+        for _ in range(3):
+            step()
+    ceiling = matmul_ceiling(device)
+    rates = {name: [] for name in rows}
+    for _ in range(o["rounds"]):
+        for name, (step, _, _) in rows.items():
+            rates[name].append(timed(step, device, o["seconds"]))
+    base = None
+    print(f"\n{'update':<40} {'updates/s':>10} {'x (a)':>7} {'GFLOP/upd':>10} {'GFLOP/s':>8}")
+    for name, (_step, k, fl) in rows.items():
+        steps_s = statistics.median(rates[name])
+        ups = steps_s * k
+        base = ups if base is None else base
+        gf = fl * steps_s / 1e9
+        print(f"{name:<40} {ups:>10.1f} {ups / base:>7.2f} {fl / k / 1e9:>10.3f} {gf:>8.1f}")
+    if device.type == "cpu":
+        d_rate, d_note = d3rlpy_iql(data, o["d3rlpy_steps"])
+        if d_rate is None:
+            print(f"(d)  d3rlpy IQL: skipped -- {d_note}")
+        else:
+            print(f"{'(d)  d3rlpy IQL':<40} {d_rate:>10.1f} {d_rate / base:>7.2f}   ({d_note})")
+    print(
+        "\nmatmul ceiling (best of 5 x 0.3 s): "
+        + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in ceiling.items())
+    )
+    if compile_note is not None:
+        print(f"torch.compile: building the three phases and 3 steps took {compile_note:.1f} s")
+    spread = {n: (min(r), max(r)) for n, r in rates.items()}
+    worst = max(spread, key=lambda n: spread[n][1] / max(spread[n][0], 1e-9))
+    lo, hi = spread[worst]
+    print(
+        f"round-to-round spread: worst row {worst.strip()} "
+        f"{lo * rows[worst][1]:.1f}..{hi * rows[worst][1]:.1f}"
+        " updates/s (machine load)"
+    )
+    full = 6_000_000
+    agg = {n: statistics.median(rates[n]) * rows[n][1] for n in rows if n.startswith("(c)")}
+    if agg:
+        name = max(agg, key=agg.get)
+        ups = agg[name]
+        print(
+            f"protocol extrapolation (4 methods x 5 seeds x 300k = 6M updates) at {name.strip()}: "
+            f"{full / ups / 3600:.1f} h"
+        )
+    return rates
+
+
+if __name__ == "__main__":
+    main()
