@@ -261,6 +261,9 @@ def stage_data(cfg: dict) -> tuple[str, dict]:
                                      frames_per_batch=int(c["frames_per_batch"]), segment=int(c["segment"]),
                                      p_arm=float(c["p_arm"]), progress=bool(c["progress"]))
         collect.run(ccfg)
+    if not (Path(path) / "metadata.json").is_file():
+        raise SystemExit(f"dataset={path}: no metadata.json there, so not a dataset folder of recipes/collect.py; "
+                         f"collect one or point dataset= at one")
     meta = json.loads((Path(path) / "metadata.json").read_text())
     return path, meta
 

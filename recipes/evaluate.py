@@ -11,7 +11,8 @@ run folder holding ``actor.pt`` and/or ``seed_*/actor.pt``.  Settings (``key=val
 
 * ``split``: ``trials`` (the evaluation trials; run each final policy on them once) or
   ``validation`` (the disjoint validation tasks: use these for any selection);
-* ``rooms`` (comma-separated), ``trials``, ``tasks`` (per trial), ``max_steps`` (default: robot's 200);
+* ``rooms`` (comma-separated), ``trials``, ``tasks`` (per trial; default 3 x 50 for ``trials``,
+  1 x 100 for ``validation``), ``max_steps`` (default: the robot's 200);
 * ``out``: folder for ``<seed>.json`` (per-episode outcomes, rates, tasks), ``<seed>_rates.csv`` and
   ``table.csv`` / ``table.md`` (rows: one per checkpoint and, for several, ``all seeds`` pooling the
   seeds x trials); default ``results/eval/<run name>_<split>``;
@@ -42,7 +43,7 @@ from fanav_trl.evaluate import (  # noqa: E402
 )
 from fanav_trl.sim.scenario import ScenarioError  # noqa: E402
 
-DEFAULTS = {"split": "trials", "rooms": "SEnv1,SEnv2,SEnv3", "trials": 3, "tasks": 50, "max_steps": 0,
+DEFAULTS = {"split": "trials", "rooms": "SEnv1,SEnv2,SEnv3", "trials": 0, "tasks": 0, "max_steps": 0,
             "out": "", "workers": 1, "robot": "turtlebot"}
 
 
@@ -65,7 +66,16 @@ def parse_cli(argv: list[str]) -> tuple[str, dict]:
         opts[k] = v
     if opts["split"] not in ("trials", "validation"):
         raise SystemExit(f"split={opts['split']!r}: use 'trials' or 'validation'")
-    return target, opts
+    return target, resolve_counts(opts)
+
+
+def resolve_counts(opts: dict) -> dict:
+    """0 = the split's default: 3 trials x 50 tasks (evaluation trials) or 1 x 100 (validation set)."""
+    opts = dict(opts)
+    val = opts["split"] == "validation"
+    opts["trials"] = opts["trials"] or (1 if val else 3)
+    opts["tasks"] = opts["tasks"] or (100 if val else 50)
+    return opts
 
 
 def label_of(path: Path) -> str:
@@ -86,6 +96,7 @@ def pooled_rates(results: list, rooms: list[str]) -> dict:
 
 def evaluate(target: str, opts: dict) -> dict:
     """Evaluate ``target``; returns ``{label: EvalResult}`` (and writes the files)."""
+    opts = resolve_counts(opts)
     try:
         paths = find_checkpoints(target)
     except (FileNotFoundError, ValueError) as e:
