@@ -52,6 +52,7 @@ runs the comparison, then the sweep (the comparison's IQL-CA runs are reused for
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import importlib.util
 import json
@@ -107,7 +108,8 @@ DEFAULTS: dict = {
                 "progress": True},
     "train": {"steps": 300, "steps_per_epoch": 100, "checkpoint_every": 1, "log_every": 100,
               "batch_size": 256, "ratio": 0.015, "temperature": 1.0, "reward_scale": 1.0,
-              "crash_oversample": 1, "hidden": [256, 256], "num_threads": 1, "progress": False, "logger": "csv"},
+              "crash_oversample": 1, "hidden": [256, 256], "num_threads": 1,
+              "engine": "stack", "precision": "fp32", "progress": False, "logger": "csv"},
     "select": "final",  # final | validation
     "select_rooms": ["SEnv1"],
     "select_tasks": 20,
@@ -207,6 +209,8 @@ def check_config(cfg: dict) -> None:
         raise SystemExit(f"methods={cfg['methods']}: choose from {list(METHOD_NAMES)}")
     if not cfg["seeds"] or len(set(cfg["seeds"])) != len(cfg["seeds"]):
         raise SystemExit(f"seeds={cfg['seeds']}: need a non-empty list of distinct ints")
+    if cfg["train"]["engine"] not in ("stack", "fused", "reference"):
+        raise SystemExit(f"train.engine={cfg['train']['engine']!r}: use stack, fused or reference")
     if cfg["select"] not in ("final", "validation"):
         raise SystemExit(f"select={cfg['select']!r}: use final or validation")
     if cfg["mode"] not in ("compare", "sweep", "both"):
@@ -280,15 +284,35 @@ def train_config(cfg: dict, method: str, dataset: str, run_dir: str, **over):
                        log_every=int(t["log_every"]), batch_size=int(t["batch_size"]), ratio=t["ratio"],
                        temperature=float(t["temperature"]), reward_scale=float(t["reward_scale"]),
                        crash_oversample=int(t["crash_oversample"]), num_threads=t["num_threads"],
-                       hidden=tuple(int(h) for h in t["hidden"]),
+                       hidden=tuple(int(h) for h in t["hidden"]), fused=t["engine"] in ("stack", "fused"),
+                       precision=str(t["precision"]),
                        progress=bool(t["progress"]), logger=str(t["logger"]),
                        action_low=(rob.v_min, -rob.w_max), action_high=(rob.v_max, rob.w_max))
 
 
 def stage_train(cfg: dict, dataset: str, methods, seeds, run_root: Path, data=None, **over) -> dict:
-    """Train every (method, seed); returns ``{method: {seed: run folder}}`` and the wall time per method."""
-    from fanav_trl.learn.training import train_seeds
+    """Train every (method, seed); returns ``{method: {seed: run folder}}`` and the wall time per method.
 
+    ``train.engine``: ``stack`` (default) trains all IQL runs side by side in one process and the BC
+    runs in a second stack (:func:`fanav_trl.learn.training.train_stack`, fused update, each run with
+    its own data order, targets and optimizer); ``fused`` / ``reference`` train the runs one after
+    another with the fused or the reference (stock ``IQLLoss``) update."""
+    from fanav_trl.learn.training import train_seeds, train_stack
+
+    engine = cfg["train"]["engine"]
+    if engine == "stack":
+        t0 = time.time()
+        keys = [(m, s) for m in methods for s in seeds]
+        cfgs = [dataclasses.replace(train_config(cfg, m, dataset, "", **over),
+                                    seed=s, run_dir=str(run_root / m / f"seed_{s}")) for m, s in keys]
+        res = train_stack(cfgs, data)
+        out: dict = {m: {} for m in methods}
+        for (m, s), r in zip(keys, res):
+            out[m][s] = r.run_dir
+        wall = round(time.time() - t0, 1)
+        print(f"[compare] trained {len(keys)} runs ({', '.join(METHOD_NAMES.get(m, m) for m in methods)} x "
+              f"{len(seeds)} seed(s)) x {cfgs[0].steps} steps side by side in {wall} s")
+        return {"runs": out, "seconds": {"stack": wall}}
     out, secs = {}, {}
     for m in methods:
         t0 = time.time()
@@ -687,15 +711,26 @@ def run_sweep(cfg: dict, argv: list[str]) -> dict:
     run_root = run_root_of(cfg, dataset)
     seeds = list(sw["seeds"] or cfg["seeds"])
     nat = natural_share(meta)
-    rows = []
+    from fanav_trl.learn.training import train_seeds, train_stack
+
+    roots = {}
     for rho in sw["ratios"]:
         same_as_main = rho != "natural" and math.isclose(float(rho), float(cfg["train"]["ratio"]))
-        root = run_root / "iql_ca" if same_as_main else run_root / "sweep" / f"rho_{rho}"
-        tc = train_config(cfg, "iql_ca", dataset, str(root), ratio=rho)
-        from fanav_trl.learn.training import train_seeds
-
-        res = train_seeds(tc, seeds, data=data)
-        evals = evaluate_cached([r.actor_path for r in res], kwargs, workers=int(cfg["eval"]["workers"]))
+        roots[str(rho)] = run_root / "iql_ca" if same_as_main else run_root / "sweep" / f"rho_{rho}"
+    actors: dict = {}
+    if cfg["train"]["engine"] == "stack":  # every rho x seed side by side
+        keys = [(rho, s) for rho in sw["ratios"] for s in seeds]
+        cfgs = [dataclasses.replace(train_config(cfg, "iql_ca", dataset, "", ratio=rho), seed=s,
+                                    run_dir=str(roots[str(rho)] / f"seed_{s}")) for rho, s in keys]
+        for (rho, _), r in zip(keys, train_stack(cfgs, data)):
+            actors.setdefault(str(rho), []).append(r.actor_path)
+    else:
+        for rho in sw["ratios"]:
+            tc = train_config(cfg, "iql_ca", dataset, str(roots[str(rho)]), ratio=rho)
+            actors[str(rho)] = [r.actor_path for r in train_seeds(tc, seeds, data=data)]
+    rows = []
+    for rho in sw["ratios"]:
+        evals = evaluate_cached(actors[str(rho)], kwargs, workers=int(cfg["eval"]["workers"]))
         x = nat if rho == "natural" else float(rho)
         row = {"rho": rho, "rho_value": x}
         for metric, key in (("SR", "success"), ("CR", "collision")):

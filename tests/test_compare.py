@@ -94,7 +94,7 @@ def test_compare_micro_budget_writes_table_iii_shaped_files(tmp_path, dataset):
 
 def test_sweep_on_validation_tasks(tmp_path, dataset):
     argv = micro(tmp_path, dataset, "mode=sweep", "sweep.ratios=0,0.05,natural", "sweep.rooms=SEnv1",
-                 "sweep.tasks=2", "train.steps=10")
+                 "sweep.tasks=2", "train.steps=10", "train.engine=reference")
     assert compare.main(argv) == 0
     rows = list(csv.DictReader(open(tmp_path / "res" / "sweep.csv")))
     assert [r["rho"] for r in rows] == ["0.0", "0.05", "natural"]
