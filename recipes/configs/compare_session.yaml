@@ -6,7 +6,8 @@
 #   LiDAR: 14.7 us per ray (30 m rays) under that load, 2-3 us idle; 1080 rays per robot-step;
 #   the Evaluator skips finished robots (no policy call, zero command, no rays): 2.3-3x faster.
 # Estimate for this preset on an idle machine: collection ~10-15 min (~40k frames; reuse a dataset
-# with dataset=... to skip it), training 9 IQL runs x 10k updates at ~95/s ~16 min + BC ~2 min,
+# with dataset=... to skip it), training 9 IQL runs x 10k updates: ~16 min at the stock ~95/s one by one,
+# less with train.engine=stack (default: all runs side by side; make demo's 4 x 300 took 20 s under load),
 # evaluation 12 policies x 450 episodes (~60-100 steps each) ~25-40 min: about 1-1.2 h (x2-3 under load).
 description: >-
   One sitting: 20k transitions (9:1) from the data policy (LiDAR demonstrator if its checkpoint
