@@ -103,7 +103,7 @@ def test_no_tunnelling_through_a_thin_wall(turtlebot):
     """A 2 cm wall at x = 3.0 m and a robot moving 1 m per step: sub-steps stop it at x = 2.79 m."""
     room = Scenario(name="thin", width=6.0, height=3.0, boxes=(Box(3.0, 1.5, 0.02, 3.0),), cylinders=())
     fast = dataclasses.replace(turtlebot, v_max=5.0)
-    env = NavEnv(room, robot=fast, num_envs=1, tasks=[Task(2.5, 1.5, 0.0, 5.0, 1.5)])
+    env = NavEnv(room, robot=fast, num_envs=1, tasks=[Task(2.5, 1.5, 0.0, 5.0, 1.5)], check_reachable=False)
     try:
         (out,) = _run(env, [[5.0, 0.0]])
     finally:

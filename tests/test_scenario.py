@@ -141,3 +141,13 @@ def test_room_figure_with_all_outcome_markers(tmp_path):
         save_room_figure(tmp_path / "x.png", sc, paths[:1], ["exploded"])
     with pytest.raises(ValueError, match="one outcome per path"):
         save_room_figure(tmp_path / "x.png", sc, paths, ["success"])
+
+
+def test_navenv_refuses_unreachable_fixed_tasks(tmp_path):
+    from fanav_trl.sim.env import NavEnv
+
+    sc = load_scenario(_write(tmp_path, wall_top=4.0))  # start and goal of task 1 in separate halves
+    with pytest.raises(ScenarioError) as e:
+        NavEnv(sc, num_envs=2, tasks="trial:0")
+    msg = _one_line(e)
+    assert "task 1 goal" in msg and "not reachable" in msg

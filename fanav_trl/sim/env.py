@@ -173,6 +173,7 @@ class NavSim:
         substep_length: m, maximal travel of one collision sub-step.
         task_margin: m, clearance beyond the radius required of random starts and goals.
         lidar_threads: ``numThreads`` of ``rayTestBatch``.
+        check_reachable: refuse fixed tasks whose goal the planner grid cannot reach from the start.
     """
 
     obs_range = OBS_RANGE
@@ -181,7 +182,8 @@ class NavSim:
     def __init__(self, scenario="SEnv1", robot="turtlebot", num_envs: int = 1, seed: int | None = None,
                  reward: RewardConfig | None = None, lidar_bins: int = 36, tasks=None,
                  min_task_distance: float = 3.0, max_steps: int | None = None, substep_length: float = 0.05,
-                 task_margin: float = 0.05, lidar_threads: int = 1):
+                 task_margin: float = 0.05, lidar_threads: int = 1,
+                 check_reachable: bool = True):
         self.scenario = _as_scenario(scenario)
         self.robot = _as_robot(robot)
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -222,6 +224,7 @@ class NavSim:
         self._collision = np.zeros(n, dtype=bool)
         self._success = np.zeros(n, dtype=bool)
         self.fixed_tasks: tuple[Task, ...] | None = None
+        self.check_reachable = bool(check_reachable)
         self.set_tasks(tasks)
 
     # -- tasks ---------------------------------------------------------------------------------
@@ -249,6 +252,16 @@ class NavSim:
                 raise ScenarioError(
                     f"{sc.name}: task {k} start ({t.sx:.3f}, {t.sy:.3f}) m puts the {self.robot.radius} m "
                     f"disc into an obstacle; move the start or the obstacle")
+        if not self.check_reachable:  # scripted tests may aim at a goal behind a wall on purpose
+            return
+        arr = np.array([t.as_list() for t in tasks])
+        unreachable = np.flatnonzero(~self.grid.reachable(arr[:, :2], arr[:, 3:5]))
+        if unreachable.size:
+            k = int(unreachable[0])
+            t = tasks[k]
+            raise ScenarioError(
+                f"{sc.name}: task {k} goal ({t.gx:.2f}, {t.gy:.2f}) m is not reachable from its start "
+                f"({t.sx:.2f}, {t.sy:.2f}) m by the {self.robot.radius} m robot; move the task or widen the passage")
 
     @property
     def grid(self):
