@@ -23,12 +23,22 @@ Each row is measured in ``rounds`` short rounds of ``seconds`` each, interleaved
 updates/s and as a ratio to (a). FLOPs per update are counted from the layer sizes (matmuls only:
 forward, weight and input gradients) and turned into achieved GFLOP/s, against a matmul ceiling
 measured in the same run (fp32 and bf16; one large ``mm`` and the ``bmm`` shape the updates use).
+
+Measured on this machine (2 cores shared with other jobs, 2026-12-13, ``threads=1 compile=1``, load
+~2): (a) 47.8 updates/s; (a') 0.86x; (b) fp32 1.50x, bf16 1.93x; compiled fp32 1.64x, bf16 2.26x;
+(c) K=5 fp32 1.81x, bf16 3.34x; K=20 fp32 1.77x, bf16 3.74x, compiled 4.13x (198 updates/s);
+(d) d3rlpy 2.8.1 0.95x. 0.683 GFLOP per update (all rows). Ceiling in that run: fp32 115, bf16
+505-679 GFLOP/s; achieved: K=20 fp32 58 GFLOP/s (50% of ceiling), K=20 bf16 compiled 135 (27%).
+With ``threads=2`` while other jobs held the cores, every row collapsed (stock 6 updates/s: OpenMP
+threads waiting for a core) -- run this on an idle machine, or use threads=1 on a shared one.
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import logging
+import os
 import statistics
 import sys
 import time
@@ -202,7 +212,10 @@ def d3rlpy_iql(data, steps):
     kw = dict(
         n_steps_per_epoch=steps, show_progress=False, logger_adapter=NoopAdapterFactory(), save_interval=10**9
     )
-    with contextlib.redirect_stdout(io.StringIO()):  # d3rlpy logs every epoch to stdout
+    import structlog
+
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))  # d3rlpy's logs
+    with contextlib.redirect_stdout(io.StringIO()):
         algo.fit(ds, n_steps=20, **dict(kw, n_steps_per_epoch=20))  # build + warm up
         t = time.perf_counter()
         algo.fit(ds, n_steps=steps, **kw)
@@ -261,6 +274,12 @@ def main(argv=None):
     if device.type == "cpu":
         torch.set_num_threads(o["threads"])
     bf16_ok, why = F.bf16_supported(device)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    if device.type == "cpu" and load > os.cpu_count():
+        print(
+            f"note: load average {load:.1f} on {os.cpu_count()} cores -- other jobs share the CPU; absolute "
+            "numbers are low and noisy, compare the ratios (measured interleaved in this run)"
+        )
     print(
         f"device {device} ({torch.cuda.get_device_name(device) if device.type == 'cuda' else 'CPU'}), "
         f"torch {torch.__version__}, threads {torch.get_num_threads()}, bf16: {bf16_ok} ({why})"
@@ -283,15 +302,17 @@ def main(argv=None):
     for k in o["ks"]:
         for p in precisions:
             rows[f"(c)  K={k} stacked, {p}"] = fused_stack(data, device, k, p)
-    compile_note = None
-    if o["compile"]:
-        t = time.perf_counter()
-        step, k, fl = fused_stack(data, device, 1, "fp32", compile_=True)
-        for _ in range(3):
-            step()
-        sync(device)
-        compile_note = time.perf_counter() - t
-        rows["(b)  fused, fp32, torch.compile"] = (step, k, fl)
+    compile_notes = []
+    if o["compile"]:  # compiled variants of the single run and of the largest stack
+        for k, p in [(1, "fp32")] + [(1, "bf16"), (max(o["ks"], default=1), "bf16")] * bf16_ok:
+            t = time.perf_counter()
+            step, kk, fl = fused_stack(data, device, k, p, compile_=True)
+            for _ in range(3):
+                step()
+            sync(device)
+            name = f"(b)  fused, {p}, compiled" if k == 1 else f"(c)  K={k} stacked, {p}, compiled"
+            compile_notes.append(f"{name.strip()}: {time.perf_counter() - t:.0f} s")
+            rows[name] = (step, kk, fl)
     for step, _, _ in rows.values():  # warm-up (allocator, oneDNN kernels, autocast caches)
         for _ in range(3):
             step()
@@ -318,8 +339,8 @@ def main(argv=None):
         "\nmatmul ceiling (best of 5 x 0.3 s): "
         + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in ceiling.items())
     )
-    if compile_note is not None:
-        print(f"torch.compile: building the three phases and 3 steps took {compile_note:.1f} s")
+    if compile_notes:
+        print("torch.compile build time (three loss phases + 3 steps): " + "; ".join(compile_notes))
     spread = {n: (min(r), max(r)) for n, r in rates.items()}
     worst = max(spread, key=lambda n: spread[n][1] / max(spread[n][0], 1e-9))
     lo, hi = spread[worst]

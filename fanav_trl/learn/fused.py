@@ -26,7 +26,17 @@ plain Adam optimizers. This module computes the same Algorithm-1 step on raw ten
 ``precision="bf16"`` runs the network passes under ``torch.autocast(dtype=torch.bfloat16)`` (master
 weights, optimizer state, losses and targets stay float32); :func:`check_precision` refuses it on a
 CPU without AVX512-BF16 / AMX-BF16. ``compile=True`` wraps the three loss phases in
-``torch.compile`` (eager fallback with a warning if compilation fails).
+``torch.compile`` (eager fallback with a warning if compilation fails). Compile is off by default in
+``TrainConfig``: building the graphs took 55-70 s on this 2-core machine with a cold inductor cache
+(6-12 s warm) and gave 1.1-1.8x (most for float32 single runs, least for bf16 stacks; see
+``bench/train_throughput.py``), so it pays only in long runs -- ``recipes/train.py`` turns it on for
+runs of >= 20k steps.
+
+With ``K`` runs stacked, run ``k``'s slice of every parameter, gradient and Adam moment is exactly what
+a separate run would hold (the summed loss has block-diagonal gradients; Adam is element-wise), so
+one stacked update equals K separate updates on the same batches to float tolerance (matmul blocking
+may differ). Different IQL methods share a stack (their batches' collision shares and actor masks
+are per run); BC runs form their own stack (no critics).
 
 Examples:
     >>> import torch

@@ -14,6 +14,14 @@ mask differ between them):
 
 BC trains the same actor by maximum likelihood on D_exp batches (no critics).
 
+Fast path: ``fused=True`` runs the same step through :mod:`fanav_trl.learn.fused` (raw tensors,
+batched matmuls, fused Adam, no per-step host syncs, its own index sampler with the same ratio
+semantics; optional ``precision="bf16"`` and ``compile=True``), and :func:`train_stack` /
+``train_seeds(..., vectorized=True)`` train several runs (seeds, methods) side by side in one
+process. Fused checkpoints add the stacked optimizer and sampler state; ``fused`` and ``precision``
+are part of the resume fingerprint. Non-finite losses are flagged on the device and reported at the
+next log or checkpoint step (naming the first bad step), not after every update.
+
 A run lives in one folder: ``config.json``; ``checkpoints/ckpt_<step>.pt`` (model, target nets,
 optimizers, RNG and sampler state, step; written atomically, read with
 ``torch.load(weights_only=True)``; the last ``keep_checkpoints`` are kept); ``actors/actor_<step>.pt``
@@ -109,7 +117,7 @@ class TrainConfig:
     device: str = "cpu"
     fused: bool = False  # the fused update of fanav_trl.learn.fused (same semantics, own sampling stream)
     precision: str = "fp32"  # fp32 | bf16 (autocast of the network passes; fused only)
-    compile: bool = False  # torch.compile the fused loss phases (eager fallback)
+    compile: bool = False  # torch.compile the fused loss phases (eager fallback); ~1 min to build, long runs only
     num_threads: int | None = None  # torch.set_num_threads; None leaves torch's default
     logger: str = "csv"  # csv | tensorboard | none
     progress: bool = True
