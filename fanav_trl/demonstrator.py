@@ -79,7 +79,7 @@ class DistillConfig:
     buffer_size: int = 400_000
     val_tasks: int = 100  # validation tasks of the room used per round
     seed: int = 0
-    out: str = "runs/demonstrator"
+    out: str = "results/demonstrator"
 
 
 @dataclass

@@ -4,7 +4,7 @@ Usage::
 
     python recipes/collect.py                                  # 200k transitions, 9:1, SEnv1
     python recipes/collect.py out=data/small total=5000 policy=expert workers=2
-    python recipes/collect.py policy=runs/demonstrator/demonstrator.pt
+    python recipes/collect.py policy=results/demonstrator/demonstrator.pt
 
 Every setting is a field of :class:`CollectConfig`; override any with ``key=value``.
 
@@ -68,7 +68,7 @@ from fanav_trl.learn.data import (  # noqa: E402
     check_dataset,
 )
 
-DEFAULT_DEMONSTRATOR = "runs/demonstrator/demonstrator.pt"  # recipes/demonstrator.py default out
+DEFAULT_DEMONSTRATOR = "results/demonstrator/demonstrator.pt"  # recipes/demonstrator.py default out
 
 
 @dataclass
