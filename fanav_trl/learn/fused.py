@@ -517,17 +517,21 @@ class StackedIQL:
             device=runs[0].device,
         )
 
+    def _pairs(self, loss) -> list:
+        """(stacked network, the loss module's matching params, twin count) for every network."""
+        pairs = [(self.actor, loss.actor_network_params, None)]
+        if self.critic:
+            pairs += [
+                (self.value, loss.value_network_params, None),
+                (self.q, loss.qvalue_network_params, self.n_q),
+                (self.q_target, loss.target_qvalue_network_params, self.n_q),
+            ]
+        return pairs
+
     def write_back(self, k: int, loss) -> None:
         """Copy run ``k``'s parameters (and target Q) into its TorchRL loss module, in place."""
         with torch.no_grad():
-            pairs = [(self.actor, loss.actor_network_params, None)]
-            if self.critic:
-                pairs += [
-                    (self.value, loss.value_network_params, None),
-                    (self.q, loss.qvalue_network_params, self.n_q),
-                    (self.q_target, loss.target_qvalue_network_params, self.n_q),
-                ]
-            for stacked, tdp, n in pairs:
+            for stacked, tdp, n in self._pairs(loss):
                 for dst, src in zip(_flat(tdp), _unstack_linear(stacked, k, n)):
                     dst.data.copy_(src)
 
@@ -571,14 +575,7 @@ class StackedIQL:
     def load_params(self, k: int, loss) -> None:
         """Copy run ``k``'s parameters from its TorchRL loss module into the stack (inverse of write_back)."""
         with torch.no_grad():
-            pairs = [(self.actor, loss.actor_network_params, None)]
-            if self.critic:
-                pairs += [
-                    (self.value, loss.value_network_params, None),
-                    (self.q, loss.qvalue_network_params, self.n_q),
-                    (self.q_target, loss.target_qvalue_network_params, self.n_q),
-                ]
-            for stacked, tdp, n in pairs:
+            for stacked, tdp, n in self._pairs(loss):
                 for dst, src in zip(_unstack_linear(stacked, k, n), _flat(tdp)):
                     dst.copy_(src)
 
