@@ -100,13 +100,19 @@ def overall_rate_interval(rooms: Mapping[str, np.ndarray], *, n_boot: int = DEFA
     xs = [_check_outcomes(v, f"rooms[{k!r}]", 3) for k, v in rooms.items()]
     if not xs:
         raise ValueError("overall_rate_interval needs at least one room")
+    return _mean_over_rooms(xs, _rate_samples, n_boot=n_boot, ci=ci, seed=seed)
+
+
+def _mean_over_rooms(xs: list[np.ndarray], sampler, *, n_boot: int, ci: float, seed: int
+                     ) -> tuple[float, float, float]:
+    """(mean, lo, hi) in % of the mean over rooms; one seed resample shared by every room."""
     s = xs[0].shape[0]
     if any(x.shape[0] != s for x in xs):
         raise ValueError(f"every room needs the same number of seeds, got {[x.shape[0] for x in xs]}")
     _check_level(ci, n_boot)
     rng = np.random.default_rng(seed)
     si = rng.integers(s, size=(int(n_boot), s))
-    samples = np.mean([_rate_samples(x, rng, int(n_boot), si) for x in xs], axis=0)
+    samples = np.mean([sampler(x, rng, int(n_boot), si) for x in xs], axis=0)
     lo, hi = _percentiles(samples, ci)
     return 100.0 * float(np.mean([x.mean() for x in xs])), 100.0 * lo, 100.0 * hi
 
@@ -153,12 +159,4 @@ def overall_paired_difference(a: Mapping[str, np.ndarray], b: Mapping[str, np.nd
     if set(a) != set(b) or not a:
         raise ValueError(f"overall_paired_difference needs the same non-empty rooms, got {sorted(a)} and {sorted(b)}")
     ds = [_paired(a[r], b[r], f"room {r!r}") for r in a]
-    s = ds[0].shape[0]
-    if any(d.shape[0] != s for d in ds):
-        raise ValueError(f"every room needs the same number of seeds, got {[d.shape[0] for d in ds]}")
-    _check_level(ci, n_boot)
-    rng = np.random.default_rng(seed)
-    si = rng.integers(s, size=(int(n_boot), s))
-    samples = np.mean([_diff_samples(d, rng, int(n_boot), si) for d in ds], axis=0)
-    lo, hi = _percentiles(samples, ci)
-    return 100.0 * float(np.mean([d.mean() for d in ds])), 100.0 * lo, 100.0 * hi
+    return _mean_over_rooms(ds, _diff_samples, n_boot=n_boot, ci=ci, seed=seed)
