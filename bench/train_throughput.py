@@ -358,7 +358,57 @@ def main(argv=None):
             f"protocol extrapolation (4 methods x 5 seeds x 300k = 6M updates) at {name.strip()}: "
             f"{full / ups / 3600:.1f} h"
         )
+    floor_analysis(rows, rates, base, ceiling)
     return rates
+
+
+def floor_analysis(rows, rates, base, ceiling):
+    """Print, for every target of the fast-training issue, what it needs against what bounds it.
+
+    For a row with F FLOPs per update and a measured time T per update, F / ceiling is the time the
+    matmuls alone would take at the best matmul rate measured in this run; T - F / ceiling is the rest
+    (elementwise ops, Adam, sampling, autograd bookkeeping, Python).  A target of X updates/s needs
+    X * F FLOP/s: above the ceiling it cannot be met by any schedule of these matmuls.
+    """
+    def ceil_of(name):
+        p = "bf16" if "bf16" in name else "fp32"
+        vals = [v for k, v in ceiling.items() if k.startswith(p)]
+        return max(vals) if vals else None
+
+    def rate(name):
+        return statistics.median(rates[name]) * rows[name][1]
+
+    def best(prefix, prec):
+        cands = [n for n in rows if n.startswith(prefix) and prec in n]
+        return max(cands, key=rate) if cands else None
+
+    k_max = max((rows[n][1] for n in rows if n.startswith("(c)")), default=0)
+    targets = [("(b) fp32 >= 2x (a)", best("(b)", "fp32"), 2.0),
+               ("(b) bf16 >= 4x (a)", best("(b)", "bf16"), 4.0),
+               (f"(c) K={k_max} bf16 >= 10x (a)", best(f"(c)  K={k_max} ", "bf16"), 10.0)]
+    print("\nfloor analysis (per update: T measured, M = matmul FLOPs / ceiling, T - M = everything else)")
+    print(f"{'target':<28} {'row':<32} {'needs upd/s':>11} {'has':>7} {'needs GFLOP/s':>13} "
+          f"{'ceiling':>8} {'T ms':>7} {'M ms':>6} {'T-M ms':>7}")
+    for label, name, factor in targets:
+        if name is None:
+            print(f"{label:<28} (row not measured)")
+            continue
+        _step, k, fl = rows[name]
+        f_upd = fl / k
+        need = factor * base
+        c = ceil_of(name)
+        t_ms = 1e3 / rate(name)
+        m_ms = 1e3 * f_upd / (c * 1e9) if c else float("nan")
+        print(f"{label:<28} {name.strip():<32} {need:>11.1f} {rate(name):>7.1f} {need * f_upd / 1e9:>13.1f} "
+              f"{c or float('nan'):>8.0f} {t_ms:>7.2f} {m_ms:>6.2f} {t_ms - m_ms:>7.2f}")
+    name = best("(c)", "bf16") or best("(c)", "fp32")
+    if name is not None:
+        f_upd = rows[name][2] / rows[name][1]
+        need = 6_000_000 / 5400
+        c = ceil_of(name)
+        print(f"full preset in 1.5 h: 6M updates need {need:.0f} updates/s = {need * f_upd / 1e9:.0f} GFLOP/s "
+              f"({100 * need * f_upd / (c * 1e9):.0f}% of the {c:.0f} GFLOP/s matmul ceiling); "
+              f"best measured {name.strip()}: {rate(name):.0f} updates/s = {rate(name) * f_upd / 1e9:.0f} GFLOP/s")
 
 
 if __name__ == "__main__":
