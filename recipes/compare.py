@@ -109,7 +109,7 @@ DEFAULTS: dict = {
     "train": {"steps": 300, "steps_per_epoch": 100, "checkpoint_every": 1, "log_every": 100,
               "batch_size": 256, "ratio": 0.015, "temperature": 1.0, "reward_scale": 1.0,
               "crash_oversample": 1, "hidden": [256, 256], "num_threads": 1,
-              "engine": "stack", "precision": "fp32", "progress": False, "logger": "csv"},
+              "engine": "stack", "precision": "fp32", "compile": False, "progress": False, "logger": "csv"},
     "select": "final",  # final | validation
     "select_rooms": ["SEnv1"],
     "select_tasks": 20,
@@ -285,7 +285,7 @@ def train_config(cfg: dict, method: str, dataset: str, run_dir: str, **over):
                        temperature=float(t["temperature"]), reward_scale=float(t["reward_scale"]),
                        crash_oversample=int(t["crash_oversample"]), num_threads=t["num_threads"],
                        hidden=tuple(int(h) for h in t["hidden"]), fused=t["engine"] in ("stack", "fused"),
-                       precision=str(t["precision"]),
+                       precision=str(t["precision"]), compile=bool(t["compile"]),
                        progress=bool(t["progress"]), logger=str(t["logger"]),
                        action_low=(rob.v_min, -rob.w_max), action_high=(rob.v_max, rob.w_max))
 
