@@ -45,7 +45,8 @@ Pipeline (every stage resumes: rerun the same command after a kill):
 
 ``mode=sweep`` trains IQL-CA for every ``sweep.ratios`` value (``natural`` = D_col's share of the
 data) and evaluates the final actors on *validation* tasks only, writing ``sweep.csv``, ``sweep.md``
-and ``sweep.png`` (SR and CR against rho, 95% intervals) to ``results/<name>/``.  ``mode=both``
+and ``sweep.png`` (SR and CR against rho, 95% intervals) to ``results/<name>/``, with its settings and
+command in ``sweep_config.yaml`` / ``sweep_command.txt`` (the comparison's files stay).  ``mode=both``
 runs the comparison, then the sweep (the comparison's IQL-CA runs are reused for rho = 0.015).
 """
 
@@ -583,12 +584,14 @@ def save_figure(folder: Path, cfg: dict, evals: dict) -> Path | None:
 
 
 # ---------------------------------------------------------------------------------------- runs
-def _prepare(cfg: dict, argv: list[str]) -> Path:
+def _prepare(cfg: dict, argv: list[str], prefix: str = "") -> Path:
+    """``results/<name>/`` with the resolved settings and the command; ``prefix`` keeps a sweep's
+    ``sweep_config.yaml`` / ``sweep_command.txt`` apart from the comparison's files in the same folder."""
     folder = ROOT / "results" / cfg["name"] if not Path(cfg["name"]).is_absolute() else Path(cfg["name"])
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    (folder / f"{prefix}config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     cmd = "python recipes/compare.py " + " ".join(shlex.quote(a) for a in argv)
-    (folder / "command.txt").write_text(cmd.strip() + "\n")
+    (folder / f"{prefix}command.txt").write_text(cmd.strip() + "\n")
     return folder
 
 
@@ -703,7 +706,7 @@ def run_sweep(cfg: dict, argv: list[str]) -> dict:
     kwargs = dict(scenarios=list(sw["rooms"]), trials=1, tasks=int(sw["tasks"]), split="validation",
                   robot=cfg["robot"], max_steps=int(cfg["eval"]["max_steps"]) or None, keep_trajectories=False)
     Evaluator(**kwargs)  # refuse bad rooms / task counts before any work
-    folder = _prepare(cfg, argv)
+    folder = _prepare(cfg, argv, prefix="sweep_")
     dataset, meta = stage_data(cfg)
     from fanav_trl.learn.data import load_dataset
 
