@@ -100,6 +100,8 @@ def test_sweep_on_validation_tasks(tmp_path, dataset):
     assert [r["rho"] for r in rows] == ["0.0", "0.05", "natural"]
     assert float(rows[2]["rho_value"]) == pytest.approx(80 / 400)  # D_col's share of the rows
     assert (tmp_path / "res" / "sweep.png").is_file()
+    assert "mode=sweep" in (tmp_path / "res" / "sweep_command.txt").read_text()
+    assert not (tmp_path / "res" / "command.txt").exists()  # the comparison's files are not the sweep's
 
 
 def test_bad_settings_are_refused(tmp_path, dataset):
