@@ -24,11 +24,12 @@ updates/s and as a ratio to (a). FLOPs per update are counted from the layer siz
 forward, weight and input gradients) and turned into achieved GFLOP/s, against a matmul ceiling
 measured in the same run (fp32 and bf16; one large ``mm`` and the ``bmm`` shape the updates use).
 
-Measured on this machine (2 cores shared with other jobs, 2026-12-13, ``threads=1 compile=1``, load
-~2): (a) 47.8 updates/s; (a') 0.86x; (b) fp32 1.50x, bf16 1.93x; compiled fp32 1.64x, bf16 2.26x;
-(c) K=5 fp32 1.81x, bf16 3.34x; K=20 fp32 1.77x, bf16 3.74x, compiled 4.13x (198 updates/s);
-(d) d3rlpy 2.8.1 0.95x. 0.683 GFLOP per update (all rows). Ceiling in that run: fp32 115, bf16
-505-679 GFLOP/s; achieved: K=20 fp32 58 GFLOP/s (50% of ceiling), K=20 bf16 compiled 135 (27%).
+Measured on this machine (2026-12-13, ``threads=1 compile=1``, the other core running
+``bench/eval_throughput.py``): (a) 46.0 updates/s; (a') 0.93x; (b) fp32 1.78x, bf16 2.13x, compiled
+bf16 2.38x; (c) K=5 fp32 2.03x, bf16 3.57x; K=20 fp32 1.98x, bf16 3.83x, compiled 3.90x (179.5
+updates/s); d3rlpy not installed in that env (an earlier run: d3rlpy 2.8.1 0.95x). 0.683 GFLOP per
+update (all rows); ceiling fp32 142, bf16 888 GFLOP/s. Floor analysis of that run: the best row
+spends 5.57 ms per update, 0.77 ms of it matmul time at the ceiling; the 10x target needs 2.2 ms.
 With ``threads=2`` while other jobs held the cores, every row collapsed (stock 6 updates/s: OpenMP
 threads waiting for a core) -- run this on an idle machine, or use threads=1 on a shared one.
 """
