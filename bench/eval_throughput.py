@@ -44,8 +44,8 @@ def parse(argv):
     return opts
 
 
-def rays_only(room: str, trajectories: list[np.ndarray]) -> tuple[float, int]:
-    """Seconds of bare rayTestBatch calls for the rays of every visited pose, and the pose count."""
+def rays_only(room: str, trajectories: list[np.ndarray]) -> float:
+    """Seconds of bare rayTestBatch calls for the rays of every visited pose."""
     env = NavEnv(room, num_envs=1, seed=0)
     lidar = env.lidar
     poses = np.concatenate([np.asarray(t, dtype=np.float64) for t in trajectories], 0)
@@ -60,7 +60,7 @@ def rays_only(room: str, trajectories: list[np.ndarray]) -> tuple[float, int]:
         pb.rayTestBatch(rayFromPositions=f, rayToPositions=t, numThreads=1, physicsClientId=cid)
     sec = time.perf_counter() - t0
     env.close()
-    return sec, len(poses)
+    return sec
 
 
 def main(argv=None):
@@ -79,7 +79,7 @@ def main(argv=None):
         wall = time.perf_counter() - t0
         n_ep = o["trials"] * o["tasks"]
         steps = int(res.episodes[room]["steps"].sum())
-        ray_s, _ = rays_only(room, res.trajectories[room])
+        ray_s = rays_only(room, res.trajectories[room])
         print(f"{room:<8} {n_ep:>8} {wall:>7.1f} {n_ep / wall:>10.2f} {steps:>11} {steps / wall:>13.0f} "
               f"{ray_s:>11.1f} {wall / ray_s:>9.2f}")
 
