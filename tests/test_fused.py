@@ -94,7 +94,7 @@ def test_log_prob_is_torchrl_tanh_normal(data):
     store = FusedData.from_run(run)
     b = store.from_tensordict(batch, low=cfg.action_low, high=cfg.action_high)
     eng = StackedIQL.from_runs([run])
-    _, neg_logp_mean = eng._actor_loss(eng.actor, None, b.sa, b.obs, b.u, b.logdet, b.is_exp, None)
+    _, neg_logp_mean, _ = eng._actor_phase(eng.actor, None, b.sa, b.obs, b.u, b.logdet, b.is_exp, None)
     with torch.no_grad():
         dist = run.actor.get_dist(batch.select("observation"))
         want = -dist.log_prob(batch["action"]).mean()

@@ -4,9 +4,13 @@ The reference update (:func:`fanav_trl.learn.training._update`) goes through Ten
 :class:`~fanav_trl.learn.buffers.RatioReplayBuffer` machinery, TorchRL's vmap'd twin Q and three
 plain Adam optimizers. This module computes the same Algorithm-1 step on raw tensors:
 
-* every network is a stack of ``G`` MLPs whose layers run as one ``torch.baddbmm`` on ``[G, B, in]``
+* every network is a stack of ``G`` MLPs whose layers run as one batched matmul on ``[G, B, in]``
   (``G = K`` for V and the actor, ``G = K * n_q`` for the twin Q), so K runs of any of the IQL
   methods (or K BC runs) cost one set of batched matmuls;
+* gradients are written out by hand (:func:`mlp_backward` and the three loss phases), not taken by
+  autograd: each phase is one pure function from parameters and batch to losses and gradients, with
+  no autograd graph, no saved-tensor bookkeeping and no dtype round trips; the tests check it against
+  the TorchRL/autograd reference update on the same batches;
 * each network pass happens once per step: target twin Q on the critic batch (V loss), V on the
   critic batch (V loss, with grad), **one** V forward after the V step on ``cat(s', s_actor)``
   (the TD target of the Q loss and the actor's baseline), the online twin Q (Q loss, with grad), the
@@ -16,16 +20,18 @@ plain Adam optimizers. This module computes the same Algorithm-1 step on raw ten
   log-likelihood is a Normal log-density of ``u``;
 * Adam is ``torch.optim.Adam(fused=True)`` (``foreach`` where fused is unavailable) on the stacked
   parameters: Adam is element-wise, so one optimizer over ``[K, ...]`` tensors is exactly K
-  independent optimizers; target nets are updated with ``torch._foreach_lerp_``;
+  independent optimizers (after the first step its fused kernel is called directly on the
+  optimizer's own state); target nets are updated with ``torch._foreach_lerp_``;
 * no host synchronisation inside a step: the losses stay on the device, non-finite losses set a
   device-side "first bad step" per loss that the caller reads every N steps;
 * batches are drawn by :class:`StackedSampler` straight from one flat row storage with
   ``torch.rand`` on one generator per run (same ratio semantics as ``RatioReplayBuffer``: per batch
   ``floor(rho B) + Bernoulli(frac)`` collision rows, exp rows first, ``is_exp`` from the source).
 
-``precision="bf16"`` runs the network passes under ``torch.autocast(dtype=torch.bfloat16)`` (master
-weights, optimizer state, losses and targets stay float32); :func:`check_precision` refuses it on a
-CPU without AVX512-BF16 / AMX-BF16. ``compile=True`` wraps the three loss phases in
+``precision="bf16"`` runs the matmuls in bfloat16 (inputs and weights cast per pass, float32
+accumulation; master weights, biases, optimizer state, losses and targets stay float32), except the
+thin first/last layers of small stacks on a CPU (:func:`layer_dtypes`); :func:`check_precision`
+refuses it on a CPU without AVX512-BF16 / AMX-BF16. ``compile=True`` wraps the three loss phases in
 ``torch.compile`` (eager fallback with a warning if compilation fails). Compile is off by default in
 ``TrainConfig``: building the graphs took 55-70 s on this 2-core machine with a cold inductor cache
 (6-12 s warm) and gave 1.1-1.8x (most for float32 single runs, least for bf16 stacks; see
@@ -130,14 +136,69 @@ def check_precision(precision: str, device: str | torch.device = "cpu") -> torch
 # ------------------------------------------------------------------------------------------ networks
 
 
-def mlp(params: Sequence[Tensor], x: Tensor) -> Tensor:
-    """Stacked ReLU MLP: ``params = [W0, b0, W1, b1, ...]`` with ``W [G, in, out]``, ``b [G, 1, out]``."""
+THIN = 64  # a layer with fewer inputs or outputs than this is "thin" (see layer_dtypes)
+LOWP_MIN_NETS = 8  # on a CPU, thin layers run in bf16 only for stacks of at least this many nets
+
+
+def layer_dtypes(params: Sequence[Tensor], lowp: torch.dtype | None, device: torch.device) -> list:
+    """The matmul dtype of each layer of a stacked MLP (``None`` = float32).
+
+    With ``lowp`` (bf16), every layer runs in it on a GPU. On a CPU a bf16 ``bmm`` costs ~45 us per call
+    whatever its size (oneDNN), against ~8-26 us for a float32 ``bmm`` of a thin layer (36-42 inputs,
+    or 1-4 outputs) of one or two nets, so thin layers of small stacks stay float32 and only the
+    hidden x hidden layers (and every layer of a stack of >= 8 nets) run in bf16.
+    """
+    ws = params[::2]
+    if lowp is None:
+        return [None] * len(ws)
+    G = ws[0].shape[0]
+    if device.type != "cpu" or G >= LOWP_MIN_NETS:
+        return [lowp] * len(ws)
+    return [lowp if min(w.shape[1], w.shape[2]) >= THIN else None for w in ws]
+
+
+def mlp_forward(params: Sequence[Tensor], dtypes: Sequence, x: Tensor, keep: bool = False):
+    """Stacked ReLU MLP ``params = [W0, b0, W1, b1, ...]`` (``W [G, in, out]``, ``b [G, 1, out]``) on ``x [G, R, in]``.
+
+    Layer ``i`` multiplies in ``dtypes[i]`` (``None`` = float32); the output is float32. With ``keep``,
+    returns ``(out, saved)`` where ``saved`` holds each layer's (input, weight) in its matmul dtype for
+    :func:`mlp_backward`; else ``(out, None)``. Eagerly a layer is one ``baddbmm`` in its dtype (bias
+    rounded to it, as autocast does) and an in-place ReLU; under ``torch.compile`` it is ``bmm`` plus a
+    float32 bias, which inductor fuses with the ReLU and the cast to the next layer's dtype.
+    """
     n = len(params) // 2
+    saved = [] if keep else None
+    fuse = torch.compiler.is_compiling()
     for i in range(n):
-        x = torch.baddbmm(params[2 * i + 1], x, params[2 * i])
+        W, b, dt = params[2 * i], params[2 * i + 1], dtypes[i]
+        x, W = x.to(dt or torch.float32), W.to(dt or torch.float32)  # no-ops for float32
+        if keep:
+            saved.append((x, W))
+        if fuse:
+            x = torch.bmm(x, W) + b  # a bf16 product plus the float32 bias is float32
+        else:
+            x = torch.baddbmm(b if dt is None else b.to(dt), x, W)
         if i < n - 1:
-            x = torch.relu_(x)  # in place: baddbmm's backward does not need its output
-    return x
+            x = torch.relu_(x)
+    return x.float(), saved
+
+
+def mlp_backward(saved, g: Tensor) -> list[Tensor]:
+    """Float32 gradients ``[dW0, db0, dW1, db1, ...]`` of ``sum(g * out)`` for a :func:`mlp_forward` pass.
+
+    ``g = dL/d out`` (float32). ReLU's derivative is read off the next layer's saved input (``> 0``, as
+    autograd's ``threshold_backward`` does); the first layer's input gradient is not computed.
+    """
+    n = len(saved)
+    grads: list[Tensor] = [None] * (2 * n)  # type: ignore[list-item]
+    for i in reversed(range(n)):
+        x, W = saved[i]
+        gi = g.to(W.dtype)
+        grads[2 * i] = torch.bmm(x.transpose(1, 2), gi).float()
+        grads[2 * i + 1] = g.sum(1, keepdim=True, dtype=torch.float32)
+        if i:
+            g = torch.ops.aten.threshold_backward(torch.bmm(gi, W.transpose(1, 2)), x, 0)
+    return grads
 
 
 def mlp_flops(widths: Sequence[int], rows: int, backward: bool = False, input_grad: bool = False) -> int:
@@ -461,24 +522,29 @@ class StackedIQL:
         self.mask_by_exp = torch.tensor(list(mask_by_exp), dtype=torch.bool, device=self.device).unsqueeze(1)
         self.half_log_2pi = math.log(math.sqrt(2 * math.pi))
 
-        def leaf(ts):
-            return [t.to(self.device).requires_grad_(True) for t in ts]
+        def on_device(ts):  # plain tensors: the gradients are computed by hand (mlp_backward)
+            return [t.to(self.device) for t in ts]
 
-        self.actor = leaf(_stack_linear(actor_params, None))
+        lowp = self.autocast_dtype
+        self.actor = on_device(_stack_linear(actor_params, None))
         self.opt = {"actor": _adam(self.actor, lr)}
+        self.dtypes = {"actor": layer_dtypes(self.actor, lowp, self.device)}
         if self.critic:
             self.n_q = q_params[0][0].shape[0]
-            self.value = leaf(_stack_linear(value_params, None))
-            self.q = leaf(_stack_linear(q_params, self.n_q))
-            self.q_target = [t.to(self.device) for t in _stack_linear(target_q_params, self.n_q)]
+            self.value = on_device(_stack_linear(value_params, None))
+            self.q = on_device(_stack_linear(q_params, self.n_q))
+            self.q_target = on_device(_stack_linear(target_q_params, self.n_q))
             self.opt["value"] = _adam(self.value, lr)
             self.opt["qvalue"] = _adam(self.q, lr)
+            self.dtypes["value"] = layer_dtypes(self.value, lowp, self.device)
+            self.dtypes["q"] = layer_dtypes(self.q, lowp, self.device)
+        self._fast_adam: dict[str, tuple] = {}
         self.first_bad = {
             n: torch.zeros(self.K, dtype=torch.int64, device=self.device)
             for n in (("loss_value", "loss_qvalue", "loss_actor") if self.critic else ("loss_actor",))
         }
         self.step_count = torch.zeros((), dtype=torch.int64, device=self.device)
-        self._phases = {"value": self._value_loss, "qvalue": self._qvalue_loss, "actor": self._actor_loss}
+        self._phases = self._eager_phases()
         self.compiled = False
         if compile:
             self._compile()
@@ -559,6 +625,7 @@ class StackedIQL:
             src = sd.get(name)
             if src is None:
                 continue
+            self._fast_adam.pop(name, None)  # rebuilt from the optimizer state at the next step
             params = opt.param_groups[0]["params"]
             per = params[0].shape[0] // self.K
             for p, m, v in zip(params, src["exp_avg"], src["exp_avg_sq"]):
@@ -580,59 +647,69 @@ class StackedIQL:
                     dst.copy_(src)
 
     # ---------------------------------------------------------------- the loss phases (pure functions)
-    def _cast(self):
-        if self.autocast_dtype is None:
-            return torch.autocast(self.device.type, enabled=False)
-        return torch.autocast(self.device.type, dtype=self.autocast_dtype)
-
     def _q_in(self, sa: Tensor) -> Tensor:
         K, B, F = sa.shape
         return sa.unsqueeze(1).expand(K, self.n_q, B, F).reshape(K * self.n_q, B, F)
 
-    def _value_loss(self, value, q_target, sa, obs):
-        """Expectile regression of V(s) toward min_j Q_target_j(s, a); per run [K]."""
-        K, B = obs.shape[:2]
-        with self._cast():
-            with torch.no_grad():
-                tq = mlp(q_target, self._q_in(sa)).float().view(K, self.n_q, B).amin(1)
-            v = mlp(value, obs).float().view(K, B)
-        diff = tq - v
-        w = torch.where(diff > 0, self.expectile, 1.0 - self.expectile)
-        return (w * diff.square()).mean(-1)
-
-    def _qvalue_loss(self, value, q, sa, obs_after_v, reward, not_term):
-        """TD(0) to r + gamma (1 - term) V(s') for each Q net (summed over nets); also V on the actor rows."""
+    def _min_q(self, q_params, sa: Tensor) -> Tensor:
         K, B = sa.shape[:2]
-        with self._cast():
-            with torch.no_grad():
-                v_all = mlp(value, obs_after_v).float().view(K, -1)  # V(s') then V(s_actor)
-            qv = mlp(q, self._q_in(sa)).float().view(K, self.n_q, B)
-        target = reward + self.gamma * not_term * v_all[:, :B]
-        return (qv - target.unsqueeze(1)).square().mean(-1).sum(1), v_all[:, B:]
+        out, _ = mlp_forward(q_params, self.dtypes["q"], self._q_in(sa))
+        return out.view(K, self.n_q, B).amin(1)
 
-    def _actor_loss(self, actor, q_target, sa, obs, u, logdet, mask, v_actor):
-        """Advantage-weighted (IQL) or plain (BC) negative log-likelihood, masked mean per run [K]."""
+    def _value_phase(self, value, q_target, sa, obs):
+        """Expectile regression of V(s) toward min_j Q_target_j(s, a): (loss [K], V gradients)."""
         K, B = obs.shape[:2]
-        with self._cast():
-            out = mlp(actor, obs).float()
-            if v_actor is not None:
-                with torch.no_grad():
-                    tq = mlp(q_target, self._q_in(sa)).float().view(K, self.n_q, B).amin(1)
+        tq = self._min_q(q_target, sa)
+        v, saved = mlp_forward(value, self.dtypes["value"], obs, keep=True)
+        diff = tq - v.view(K, B)
+        w = torch.where(diff > 0, self.expectile, 1.0 - self.expectile)
+        loss = (w * diff.square()).mean(-1)
+        g = (-2.0 / B) * w * diff  # d loss / d v
+        return loss, mlp_backward(saved, g.unsqueeze(-1))
+
+    def _qvalue_phase(self, value, q, sa, obs_after_v, reward, not_term):
+        """TD(0) to r + gamma (1 - term) V(s') for each Q net, summed over nets: (loss [K], V on the
+        actor rows [K, B_actor], Q gradients). ``obs_after_v = cat(s', s_actor)`` goes through V once."""
+        K, B = sa.shape[:2]
+        v_all, _ = mlp_forward(value, self.dtypes["value"], obs_after_v)
+        v_all = v_all.view(K, -1)  # V(s') then V(s_actor)
+        qv, saved = mlp_forward(q, self.dtypes["q"], self._q_in(sa), keep=True)
+        target = reward + self.gamma * not_term * v_all[:, :B]
+        err = qv.view(K, self.n_q, B) - target.unsqueeze(1)
+        loss = err.square().mean(-1).sum(1)
+        g = (2.0 / B) * err  # d loss / d q_j
+        return loss, v_all[:, B:], mlp_backward(saved, g.reshape(K * self.n_q, B, 1))
+
+    def _actor_phase(self, actor, q_target, sa, obs, u, logdet, mask, v_actor):
+        """Advantage-weighted (IQL) or plain (BC) negative log-likelihood, masked mean per run:
+        (loss [K], mean -log pi over all rows [K], actor gradients)."""
+        K, B = obs.shape[:2]
+        out, saved = mlp_forward(actor, self.dtypes["actor"], obs, keep=True)
         A = u.shape[-1]
         loc, raw = out[..., :A], out[..., A:]
-        scale = (torch.nn.functional.softplus(raw + self.scale_bias) + self.scale_min).clamp_min(
-            self.scale_lb
-        )
+        pre = raw + self.scale_bias
+        s0 = torch.nn.functional.softplus(pre) + self.scale_min
+        scale = s0.clamp_min(self.scale_lb)
         z = (u - loc) / scale
         log_prob = (-0.5 * z.square() - scale.log() - self.half_log_2pi).sum(-1) - logdet
+        m = mask.to(log_prob.dtype)
+        denom = m.sum(-1, keepdim=True).clamp_min(torch.finfo(log_prob.dtype).tiny)
         if v_actor is None:
-            per_row = -log_prob
+            wm = m
         else:
-            w = torch.exp((tq - v_actor) * self.beta).clamp_max(MAX_WEIGHT)
-            per_row = -(w * log_prob)
-        m = mask.to(per_row.dtype)
-        loss = (per_row * m).sum(-1) / m.sum(-1).clamp_min(torch.finfo(per_row.dtype).tiny)
-        return loss, -log_prob.detach().mean(-1)
+            tq = self._min_q(q_target, sa)
+            wm = torch.exp((tq - v_actor) * self.beta).clamp_max(MAX_WEIGHT) * m
+        loss = -(wm * log_prob).sum(-1) / denom.squeeze(-1)
+        # d loss / d log_prob = -wm / denom; then through z = (u - loc) / scale and the scale mapping
+        c = (wm / denom).unsqueeze(-1)
+        d_loc = -c * z / scale
+        d_scale = -c * (z.square() - 1.0) / scale
+        d_raw = torch.where(s0 >= self.scale_lb, d_scale * torch.sigmoid(pre), 0.0)
+        grads = mlp_backward(saved, torch.cat([d_loc, d_raw], -1))
+        return loss, -log_prob.mean(-1), grads
+
+    def _eager_phases(self) -> dict:
+        return {"value": self._value_phase, "qvalue": self._qvalue_phase, "actor": self._actor_phase}
 
     def _compile(self) -> None:
         try:
@@ -650,7 +727,7 @@ class StackedIQL:
             warnings.warn(
                 f"torch.compile failed ({type(err).__name__}: {err}); falling back to eager", stacklevel=2
             )
-            self._phases = {"value": self._value_loss, "qvalue": self._qvalue_loss, "actor": self._actor_loss}
+            self._phases = self._eager_phases()
             self.compiled = False
             return self._phases[name](*args)
 
@@ -658,37 +735,71 @@ class StackedIQL:
         fb = self.first_bad[name]
         fb.copy_(torch.where((fb == 0) & ~torch.isfinite(loss), self.step_count, fb))
 
-    @staticmethod
-    def _opt_step(opt: torch.optim.Optimizer, loss: Tensor) -> None:
-        loss.sum().backward()  # runs are independent: d(sum_k L_k)/d theta_k = dL_k/d theta_k
+    def _adam_step(self, name: str, grads: list[Tensor]) -> None:
+        """One Adam step of network ``name`` with the given gradients (summed over runs: block-diagonal).
+
+        The first step goes through ``torch.optim.Adam.step`` (it creates the state); later ones call
+        the same fused kernel directly on that state, skipping the optimizer's per-call Python work.
+        """
+        opt = self.opt[name]
+        fast = self._fast_adam.get(name)
+        if fast is not None:
+            params, exp_avg, exp_avg_sq, steps, hp = fast
+            torch._foreach_add_(steps, 1)
+            torch._fused_adam_(params, grads, exp_avg, exp_avg_sq, [], steps, **hp)
+            return
+        params = opt.param_groups[0]["params"]
+        for p, g in zip(params, grads):
+            p.grad = g
         opt.step()
-        opt.zero_grad(set_to_none=True)
+        for p in params:
+            p.grad = None
+        group = opt.param_groups[0]
+        if group.get("fused") and not group["amsgrad"] and not group["weight_decay"] and not group["maximize"]:
+            st = [opt.state[p] for p in params]
+            hp = dict(
+                amsgrad=False,
+                lr=group["lr"],
+                beta1=group["betas"][0],
+                beta2=group["betas"][1],
+                weight_decay=0.0,
+                eps=group["eps"],
+                maximize=False,
+                grad_scale=None,
+                found_inf=None,
+            )
+            self._fast_adam[name] = (
+                params,
+                [s["exp_avg"] for s in st],
+                [s["exp_avg_sq"] for s in st],
+                [s["step"] for s in st],
+                hp,
+            )
 
     # ---------------------------------------------------------------- one Algorithm-1 step
     def step(self, mix: Batch | None, act: Batch | None) -> dict[str, Tensor]:
         """V step, Q step, soft target update, actor step (``act=None``: the actor uses ``mix``).
 
-        Returns detached per-run losses ``[K]`` (device tensors; nothing is synchronised)."""
+        Returns per-run losses ``[K]`` (device tensors; nothing is synchronised)."""
         self.step_count += 1
         out: dict[str, Tensor] = {}
         if act is None:
             act = mix
         v_actor = None
         if self.critic:
-            lv = self._run_phase("value", self.value, self.q_target, mix.sa, mix.obs)
-            self._opt_step(self.opt["value"], lv)
+            lv, gv = self._run_phase("value", self.value, self.q_target, mix.sa, mix.obs)
+            self._adam_step("value", gv)
             both = torch.cat([mix.next_obs, act.obs], 1)
-            lq, v_actor = self._run_phase(
+            lq, v_actor, gq = self._run_phase(
                 "qvalue", self.value, self.q, mix.sa, both, mix.reward, mix.not_term
             )
-            self._opt_step(self.opt["qvalue"], lq)
-            with torch.no_grad():
-                torch._foreach_lerp_(self.q_target, [p.detach() for p in self.q], self.tau)
-            out["loss_value"], out["loss_qvalue"] = lv.detach(), lq.detach()
+            self._adam_step("qvalue", gq)
+            torch._foreach_lerp_(self.q_target, self.q, self.tau)
+            out["loss_value"], out["loss_qvalue"] = lv, lq
             self._track("loss_value", lv)
             self._track("loss_qvalue", lq)
         mask = act.is_exp | ~self.mask_by_exp
-        la, ent = self._run_phase(
+        la, ent, ga = self._run_phase(
             "actor",
             self.actor,
             self.q_target if self.critic else None,
@@ -699,9 +810,9 @@ class StackedIQL:
             mask,
             v_actor,
         )
-        self._opt_step(self.opt["actor"], la)
+        self._adam_step("actor", ga)
         self._track("loss_actor", la)
-        out["loss_actor"] = la.detach()
+        out["loss_actor"] = la
         out["entropy"] = ent
         return out
 
