@@ -3,6 +3,7 @@ K separate runs, sampler ratio semantics, bf16 tracking float32, fused training 
 
 import dataclasses
 import math
+import warnings
 
 import pytest
 import torch
@@ -132,6 +133,56 @@ def test_vectorised_stack_equals_separate_runs(data):
         )
     # the three runs saw different data and drifted apart
     assert not torch.equal(stack.actor[0][0], stack.actor[0][1])
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_compiled_step_equals_eager_step(data, precision):
+    """torch.compile of the hand-written phases (bias add fused with ReLU) == the eager phases."""
+    if precision == "bf16" and not fused.bf16_supported("cpu")[0]:
+        pytest.skip("no native bf16 on this CPU (the bf16 refusal is tested below)")
+    small = dict(SMALL, hidden=(64, 64))  # 64-wide hidden layers run in bf16 (layer_dtypes)
+    cfgs = [TrainConfig(method=m, seed=s, **small) for s, m in enumerate(("iql_ca", "iql_dm"))]
+    eager, compiled = (
+        StackedIQL.from_runs([_Run(c, data, torch.device("cpu")) for c in cfgs], precision=precision, compile=c)
+        for c in (False, True)
+    )
+    runs = [_Run(c, data, torch.device("cpu")) for c in cfgs]
+    sampler = StackedSampler.from_runs(runs, FusedData.from_run(runs[0]))
+    # fp32: same math up to operation order; bf16: the compiled bias add is float32, the eager one bf16
+    tol = dict(rel=1e-5, abs=1e-6) if precision == "fp32" else dict(rel=2e-2, abs=2e-3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a compile failure (eager fallback) would fail the test
+        for _ in range(3):
+            mix, act = sampler.sample()
+            a, b = eager.step(mix, act), compiled.step(mix, act)
+            for name in ("loss_value", "loss_qvalue", "loss_actor"):
+                assert b[name].tolist() == pytest.approx(a[name].tolist(), **tol), name
+    assert compiled.compiled
+    if precision == "fp32":
+        worst = max((x - y).abs().max().item() for x, y in zip(eager.q + eager.actor, compiled.q + compiled.actor))
+        assert worst < 1e-6, worst
+    # the gradients themselves, on the same parameters and batch (Adam's first steps are ~lr * sign(g),
+    # so bf16 parameters can differ by a few lr where a gradient is near zero; the gradients cannot):
+    # fp32 compiled == eager; bf16 compiled is as close to the fp32 gradient as bf16 eager is
+    # (measured: 0.1-6.7% from fp32 for both, on these tiny freshly initialised nets)
+    f32 = eager if precision == "fp32" else StackedIQL.from_runs(runs, precision="fp32")
+    mix, act = sampler.sample()
+    both = torch.cat([mix.next_obs, act.obs], 1)
+    mask = act.is_exp | ~f32.mask_by_exp
+    v_act = f32._qvalue_phase(f32.value, f32.q, mix.sa, both, mix.reward, mix.not_term)[1]
+    args = {
+        "value": (f32.value, f32.q_target, mix.sa, mix.obs),
+        "qvalue": (f32.value, f32.q, mix.sa, both, mix.reward, mix.not_term),
+        "actor": (f32.actor, f32.q_target, act.sa, act.obs, act.u, act.logdet, mask, v_act),
+    }
+    for name, a in args.items():
+        g32, ge, gc = (e._phases[name](*a)[-1] for e in (f32, eager, compiled))
+        for x, y, z in zip(g32, ge, gc):
+            err_e, err_c = ((x - y).norm() / x.norm()).item(), ((x - z).norm() / x.norm()).item()
+            if precision == "fp32":
+                assert err_c < 1e-5, (name, x.shape, err_c)
+            else:
+                assert err_c < 1.5 * err_e + 2e-3, (name, x.shape, err_c, err_e)
 
 
 def _slice(b, k):
