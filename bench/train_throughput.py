@@ -178,6 +178,30 @@ def fused_stack(data, device, k, precision, compile_=False):
     return step, k, eng.flops_per_step(BATCH)
 
 
+def fused_protocol(data, device, precision, compile_=False, seeds=5):
+    """The comparison's 20 runs as ``recipes/compare.py`` trains them: one stack of the 15 IQL runs
+    (IQL-CA, IQL-SO, IQL-DM x 5 seeds) and one of the 5 BC runs; one step = one update of each run."""
+    iql = [
+        TrainConfig(method=m, seed=s, progress=False, device=str(device))
+        for m in ("iql_ca", "iql_so", "iql_dm")
+        for s in range(seeds)
+    ]
+    bc = [TrainConfig(method="bc", seed=s, progress=False, device=str(device)) for s in range(seeds)]
+    parts = []
+    for cfgs in (iql, bc):
+        runs = [_Run(c, data, device) for c in cfgs]
+        eng = F.StackedIQL.from_runs(runs, precision=precision, compile=compile_)
+        parts.append((eng, F.StackedSampler.from_runs(runs, F.FusedData.from_run(runs[0]))))
+
+    def step():
+        out = {}
+        for i, (eng, sampler) in enumerate(parts):
+            out.update({f"{k}_{i}": v for k, v in eng.step(*sampler.sample()).items()})
+        return out
+
+    return step, len(iql) + len(bc), sum(eng.flops_per_step(BATCH) for eng, _ in parts)
+
+
 def d3rlpy_iql(data, steps):
     try:
         import d3rlpy
@@ -303,15 +327,21 @@ def main(argv=None):
     for k in o["ks"]:
         for p in precisions:
             rows[f"(c)  K={k} stacked, {p}"] = fused_stack(data, device, k, p)
+    for p in precisions:
+        rows[f"(c)  protocol 15 IQL + 5 BC, {p}"] = fused_protocol(data, device, p)
     compile_notes = []
     if o["compile"]:  # compiled variants of the single run and of the largest stack
-        for k, p in [(1, "fp32")] + [(1, "bf16"), (max(o["ks"], default=1), "bf16")] * bf16_ok:
+        for k, p in [(1, "fp32")] + [(1, "bf16"), (max(o["ks"], default=1), "bf16"), ("protocol", "bf16")] * bf16_ok:
             t = time.perf_counter()
-            step, kk, fl = fused_stack(data, device, k, p, compile_=True)
+            if k == "protocol":
+                step, kk, fl = fused_protocol(data, device, p, compile_=True)
+                name = f"(c)  protocol 15 IQL + 5 BC, {p}, compiled"
+            else:
+                step, kk, fl = fused_stack(data, device, k, p, compile_=True)
+                name = f"(b)  fused, {p}, compiled" if k == 1 else f"(c)  K={k} stacked, {p}, compiled"
             for _ in range(3):
                 step()
             sync(device)
-            name = f"(b)  fused, {p}, compiled" if k == 1 else f"(c)  K={k} stacked, {p}, compiled"
             compile_notes.append(f"{name.strip()}: {time.perf_counter() - t:.0f} s")
             rows[name] = (step, kk, fl)
     for step, _, _ in rows.values():  # warm-up (allocator, oneDNN kernels, autocast caches)
@@ -351,12 +381,12 @@ def main(argv=None):
         " updates/s (machine load)"
     )
     full = 6_000_000
-    agg = {n: statistics.median(rates[n]) * rows[n][1] for n in rows if n.startswith("(c)")}
+    agg = {n: statistics.median(rates[n]) * rows[n][1] for n in rows if n.startswith("(c)  protocol")}
     if agg:
         name = max(agg, key=agg.get)
         ups = agg[name]
         print(
-            f"protocol extrapolation (4 methods x 5 seeds x 300k = 6M updates) at {name.strip()}: "
+            f"full-preset extrapolation (4 methods x 5 seeds x 300k = 6M updates) at {name.strip()}: "
             f"{full / ups / 3600:.1f} h"
         )
     floor_analysis(rows, rates, base, ceiling)
@@ -383,10 +413,9 @@ def floor_analysis(rows, rates, base, ceiling):
         cands = [n for n in rows if n.startswith(prefix) and prec in n]
         return max(cands, key=rate) if cands else None
 
-    k_max = max((rows[n][1] for n in rows if n.startswith("(c)")), default=0)
     targets = [("(b) fp32 >= 2x (a)", best("(b)", "fp32"), 2.0),
                ("(b) bf16 >= 4x (a)", best("(b)", "bf16"), 4.0),
-               (f"(c) K={k_max} bf16 >= 10x (a)", best(f"(c)  K={k_max} ", "bf16"), 10.0)]
+               ("(c) 20 runs bf16 >= 10x (a)", best("(c)  protocol", "bf16"), 10.0)]
     print("\nfloor analysis (per update: T measured, M = matmul FLOPs / ceiling, T - M = everything else)")
     print(f"{'target':<28} {'row':<32} {'needs upd/s':>11} {'has':>7} {'needs GFLOP/s':>13} "
           f"{'ceiling':>8} {'T ms':>7} {'M ms':>6} {'T-M ms':>7}")
@@ -402,7 +431,7 @@ def floor_analysis(rows, rates, base, ceiling):
         m_ms = 1e3 * f_upd / (c * 1e9) if c else float("nan")
         print(f"{label:<28} {name.strip():<32} {need:>11.1f} {rate(name):>7.1f} {need * f_upd / 1e9:>13.1f} "
               f"{c or float('nan'):>8.0f} {t_ms:>7.2f} {m_ms:>6.2f} {t_ms - m_ms:>7.2f}")
-    name = best("(c)", "bf16") or best("(c)", "fp32")
+    name = best("(c)  protocol", "bf16") or best("(c)  protocol", "fp32")
     if name is not None:
         f_upd = rows[name][2] / rows[name][1]
         need = 6_000_000 / 5400

@@ -48,6 +48,12 @@ data) and evaluates the final actors on *validation* tasks only, writing ``sweep
 and ``sweep.png`` (SR and CR against rho, 95% intervals) to ``results/<name>/``, with its settings and
 command in ``sweep_config.yaml`` / ``sweep_command.txt`` (the comparison's files stay).  ``mode=both``
 runs the comparison, then the sweep (the comparison's IQL-CA runs are reused for rho = 0.015).
+``mode=train`` runs stages 1-2 only and writes ``train_timing.json`` (wall time, aggregate updates/s
+and the hours a 300k-update run of the same 20 runs would take at that rate) beside
+``train_config.yaml`` / ``train_command.txt``: the measured basis of the README's full-preset figure.
+
+``train.precision=auto`` (the ``full`` preset) trains in bf16 where the CPU (or GPU) runs it natively
+and in float32 elsewhere; ``fp32`` / ``bf16`` force one (bf16 on a CPU without it is refused).
 """
 
 from __future__ import annotations
@@ -110,7 +116,8 @@ DEFAULTS: dict = {
     "train": {"steps": 300, "steps_per_epoch": 100, "checkpoint_every": 1, "log_every": 100,
               "batch_size": 256, "ratio": 0.015, "temperature": 1.0, "reward_scale": 1.0,
               "crash_oversample": 1, "hidden": [256, 256], "num_threads": 1,
-              "engine": "stack", "precision": "fp32", "compile": False, "progress": False, "logger": "csv"},
+              "engine": "stack", "precision": "fp32",  # fp32 | bf16 | auto (bf16 where it is native)
+              "compile": False, "progress": False, "logger": "csv"},
     "select": "final",  # final | validation
     "select_rooms": ["SEnv1"],
     "select_tasks": 20,
@@ -214,8 +221,8 @@ def check_config(cfg: dict) -> None:
         raise SystemExit(f"train.engine={cfg['train']['engine']!r}: use stack, fused or reference")
     if cfg["select"] not in ("final", "validation"):
         raise SystemExit(f"select={cfg['select']!r}: use final or validation")
-    if cfg["mode"] not in ("compare", "sweep", "both"):
-        raise SystemExit(f"mode={cfg['mode']!r}: use compare, sweep or both")
+    if cfg["mode"] not in ("compare", "sweep", "both", "train"):
+        raise SystemExit(f"mode={cfg['mode']!r}: use compare, sweep, both or train")
     for k in ("trials", "tasks"):
         if int(cfg["eval"][k]) < 1:
             raise SystemExit(f"eval.{k}={cfg['eval'][k]} must be >= 1")
@@ -273,12 +280,22 @@ def stage_data(cfg: dict) -> tuple[str, dict]:
     return path, meta
 
 
+def resolve_precision(precision: str, device: str = "cpu") -> str:
+    """``auto`` -> ``bf16`` where ``device`` runs bfloat16 natively, else ``fp32``; other values unchanged."""
+    if precision != "auto":
+        return precision
+    from fanav_trl.learn.fused import bf16_supported
+
+    return "bf16" if bf16_supported(device)[0] else "fp32"
+
+
 def train_config(cfg: dict, method: str, dataset: str, run_dir: str, **over):
     from fanav_trl.learn.training import TrainConfig
     from fanav_trl.sim.scenario import load_robot
 
     t = dict(cfg["train"])
     t.update(over)
+    t["precision"] = resolve_precision(str(t["precision"]))
     rob = load_robot(cfg["robot"])
     return TrainConfig(method=method, dataset=dataset, run_dir=run_dir, steps=int(t["steps"]),
                        steps_per_epoch=int(t["steps_per_epoch"]), checkpoint_every=int(t["checkpoint_every"]),
@@ -694,6 +711,38 @@ def run_compare(cfg: dict, argv: list[str]) -> dict:
     return summary
 
 
+def run_train(cfg: dict, argv: list[str]) -> dict:
+    """Stages 1-2 only (data, training), timed: ``train_timing.json`` in ``results/<name>/``."""
+    folder = _prepare(cfg, argv, prefix="train_")
+    t0 = time.time()
+    dataset, _meta = stage_data(cfg)
+    data_s = round(time.time() - t0, 1)
+    from fanav_trl.learn.data import load_dataset
+
+    data = load_dataset(dataset)
+    run_root = run_root_of(cfg, dataset)
+    fresh = not any(run_root.glob("*/seed_*/checkpoints/ckpt_*.pt"))  # else the rate would cover only new steps
+    t0 = time.time()
+    tr = stage_train(cfg, dataset, cfg["methods"], cfg["seeds"], run_root, data=data)
+    train_s = round(time.time() - t0, 1)
+    n, steps = len(cfg["methods"]) * len(cfg["seeds"]), int(cfg["train"]["steps"])
+    tc = train_config(cfg, cfg["methods"][0], dataset, "")
+    timing = {
+        "runs": n, "steps": steps, "fresh_runs": fresh, "data_s": data_s, "train_s": train_s,
+        "train_s_per_part": tr["seconds"], "precision": tc.precision, "compile": tc.compile,
+        "num_threads": tc.num_threads, "engine": cfg["train"]["engine"],
+        "updates_per_s": round(n * steps / train_s, 1) if fresh else None,
+        "hours_for_300k_steps": round(train_s * 300_000 / steps / 3600, 2) if fresh else None,
+    }
+    (folder / "train_timing.json").write_text(json.dumps(timing, indent=1))
+    if fresh:
+        print(f"[compare] {n} runs x {steps} steps in {train_s:.0f} s = {timing['updates_per_s']:.0f} updates/s "
+              f"aggregate; 300k steps at this rate: {timing['hours_for_300k_steps']:.2f} h")
+    else:
+        print(f"[compare] {n} runs trained to {steps} steps in {train_s:.0f} s (resumed runs: no rate recorded)")
+    return timing
+
+
 def natural_share(meta: dict) -> float:
     c = meta["counts"]
     return c["col"] / max(c["col"] + c["exp"], 1)
@@ -800,6 +849,8 @@ def main(argv=None) -> int:
             run_compare(cfg, argv)
         if cfg["mode"] in ("sweep", "both"):
             run_sweep(cfg, argv)
+        if cfg["mode"] == "train":
+            run_train(cfg, argv)
     except (ValueError, FileNotFoundError, FloatingPointError) as e:
         raise SystemExit(f"compare.py: {e}") from None
     return 0

@@ -104,6 +104,25 @@ def test_sweep_on_validation_tasks(tmp_path, dataset):
     assert not (tmp_path / "res" / "command.txt").exists()  # the comparison's files are not the sweep's
 
 
+def test_train_mode_times_fresh_runs_and_auto_precision(tmp_path, dataset):
+    from fanav_trl.learn.fused import bf16_supported
+
+    argv = micro(tmp_path, dataset, "mode=train", "train.precision=auto")
+    assert compare.main(argv) == 0
+    out = tmp_path / "res"
+    t = json.loads((out / "train_timing.json").read_text())
+    assert (t["runs"], t["steps"], t["fresh_runs"]) == (4, 20, True)
+    assert t["precision"] == ("bf16" if bf16_supported("cpu")[0] else "fp32")
+    assert t["updates_per_s"] == pytest.approx(4 * 20 / t["train_s"], rel=0.01)
+    assert t["hours_for_300k_steps"] == pytest.approx(t["train_s"] * 15_000 / 3600, rel=0.01)
+    for m in ("bc", "iql_dm", "iql_so", "iql_ca"):  # trained, nothing evaluated
+        assert len(list((tmp_path / "runs").glob(f"**/{m}/seed_0/actor.pt"))) == 1, m
+    assert (out / "train_command.txt").is_file() and not (out / "table.csv").exists()
+    # a second call finds trained runs: no rate, since it would not cover the steps already done
+    assert compare.main(argv) == 0
+    assert json.loads((out / "train_timing.json").read_text())["updates_per_s"] is None
+
+
 def test_bad_settings_are_refused(tmp_path, dataset):
     with pytest.raises(SystemExit, match="unknown budget 'huge'"):
         compare.load_config(["budget=huge"])

@@ -17,6 +17,8 @@ train:
   checkpoint_every: 10
   log_every: 1000
   num_threads: 2
+  precision: auto      # bf16 where the CPU/GPU has it (AVX512-BF16/AMX), else float32
+  compile: true         # ~25 s to build on 2 cores; 1.3-1.8x faster (bench/train_throughput.py)
 select: validation
 select_rooms: [SEnv1]
 select_tasks: 100
