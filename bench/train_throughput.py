@@ -297,6 +297,7 @@ def main(argv=None):
     o = parse(sys.argv[1:] if argv is None else argv)
     device = torch.device(o["device"])
     if device.type == "cpu":
+        torch.set_flush_denormal(True)  # as the training recipes do, before any thread starts
         torch.set_num_threads(o["threads"])
     bf16_ok, why = F.bf16_supported(device)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0

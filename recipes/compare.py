@@ -843,6 +843,9 @@ def main(argv=None) -> int:
 
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg = load_config(argv)
+    # flush-to-zero before any thread starts (threads inherit it): denormal float32 arithmetic is ~100x
+    # slower on x86, and long training runs grow denormal Adam moments (see StackedIQL.flush_denormal_moments)
+    torch.set_flush_denormal(True)
     torch.set_num_threads(max(1, int(cfg["train"]["num_threads"] or 1)))
     try:
         if cfg["mode"] in ("compare", "both"):

@@ -19,10 +19,11 @@ metadata).
 
 Speed: this recipe uses the fused update (:mod:`fanav_trl.learn.fused`) unless ``fused=false`` is
 given (the library's ``TrainConfig`` keeps the reference update as its default). ``precision=bf16``
-runs the network passes in bfloat16 autocast (CPUs with AVX512-BF16/AMX, or a GPU); ``compile=true``
-wraps the loss phases in ``torch.compile``: on by default for runs of >= 20k steps (building the
-graphs takes about a minute on this 2-core machine, repaid after a few thousand updates), off for
-shorter runs and in the library's ``TrainConfig`` (tests, smoke runs); see ``bench/train_throughput.py``.
+runs the matmuls in bfloat16 with float32 weights, optimizer state and losses (CPUs with
+AVX512-BF16/AMX, or a GPU); ``compile=true`` wraps the loss phases in ``torch.compile``: on by default
+for runs of >= 20k steps (building the graphs takes 15-30 s on this 2-core machine, repaid after
+~10-15k single-run updates or a few thousand stacked ones), off for shorter runs and in the library's
+``TrainConfig`` (tests, smoke runs); see ``bench/train_throughput.py``.
 
 Output: ``<run_dir>/config.json``, ``checkpoints/``, ``actors/actor_<step>.pt``, ``actor.pt`` (final
 policy; load it with :func:`fanav_trl.learn.models.load_actor`), ``logs/`` (CSV of the losses,
@@ -47,7 +48,7 @@ import yaml  # noqa: E402
 
 from fanav_trl.learn.training import TrainConfig, train, train_seeds  # noqa: E402
 
-# runs at least this long get torch.compile unless compile= is given (building takes ~1 min on 2 cores)
+# runs at least this long get torch.compile unless compile= is given (building takes 15-30 s on 2 cores)
 COMPILE_FROM_STEPS = 20_000
 
 
@@ -153,6 +154,11 @@ def vectorized_flag(argv: list[str]) -> bool:
 
 
 def main(argv: list[str] | None = None):
+    import torch
+
+    # flush-to-zero before any thread starts (threads inherit it): denormal float32 arithmetic is ~100x
+    # slower on x86, and long runs grow denormal Adam moments (see StackedIQL.flush_denormal_moments)
+    torch.set_flush_denormal(True)
     argv = sys.argv[1:] if argv is None else argv
     cfg, seeds = parse_cli(argv)
     vectorized = vectorized_flag(argv)
@@ -164,7 +170,7 @@ def main(argv: list[str] | None = None):
     if "fused" not in explicit:  # the recipe trains with the fused update unless told otherwise
         cfg = dataclasses.replace(cfg, fused=True)
     if "compile" not in explicit and cfg.fused and cfg.steps >= COMPILE_FROM_STEPS:
-        cfg = dataclasses.replace(cfg, compile=True)  # ~1 min to build, repaid within a few thousand steps
+        cfg = dataclasses.replace(cfg, compile=True)  # 15-30 s to build, repaid well within 20k steps
     bounds = robot_bounds(cfg.dataset, explicit)
     if bounds:
         cfg = dataclasses.replace(cfg, **bounds)

@@ -262,6 +262,29 @@ def test_bf16_tracks_fp32_or_refuses_clearly(data, monkeypatch):
         check_precision("fp16", "cpu")
 
 
+def test_denormal_adam_moments_are_zeroed_every_100_steps(data):
+    """Moments below float32's smallest normal (x86 computes them ~100x slower) become 0, every 100 steps."""
+    run = _Run(TrainConfig(method="iql_ca", **SMALL), data, torch.device("cpu"))
+    eng = StackedIQL.from_runs([run])
+    sampler = StackedSampler.from_runs([run], FusedData.from_run(run))
+    eng.step(*sampler.sample())  # creates the Adam state
+    tiny = torch.finfo(torch.float32).tiny
+    st = eng.opt["qvalue"].state[eng.q[2]]
+    m, v = st["exp_avg"].view(-1), st["exp_avg_sq"].view(-1)
+    m[:4] = torch.tensor([1e-40, -3e-39, 2 * tiny, -0.5])
+    v[0] = 1e-42
+    before = m[4:].clone()
+    eng.flush_denormal_moments()
+    assert m[:4].tolist() == [0.0, 0.0, pytest.approx(2 * tiny), -0.5] and v[0] == 0
+    assert torch.equal(m[4:], before)  # everything else untouched
+    calls = []
+    eng.flush_denormal_moments = lambda: calls.append(int(eng.step_count))
+    eng.step_count.fill_(98)
+    for _ in range(4):  # steps 99..102
+        eng.step(*sampler.sample())
+    assert calls == [100] == [fused.DENORMAL_FLUSH_EVERY]
+
+
 class _Kill(Exception):
     pass
 

@@ -31,12 +31,15 @@ plain Adam optimizers. This module computes the same Algorithm-1 step on raw ten
 ``precision="bf16"`` runs the matmuls in bfloat16 (inputs and weights cast per pass, float32
 accumulation; master weights, biases, optimizer state, losses and targets stay float32), except the
 thin first/last layers of small stacks on a CPU (:func:`layer_dtypes`); :func:`check_precision`
-refuses it on a CPU without AVX512-BF16 / AMX-BF16. ``compile=True`` wraps the three loss phases in
-``torch.compile`` (eager fallback with a warning if compilation fails). Compile is off by default in
-``TrainConfig``: building the graphs took 55-70 s on this 2-core machine with a cold inductor cache
-(6-12 s warm) and gave 1.1-1.8x (most for float32 single runs, least for bf16 stacks; see
-``bench/train_throughput.py``), so it pays only in long runs -- ``recipes/train.py`` turns it on for
-runs of >= 20k steps.
+refuses it on a CPU without AVX512-BF16 / AMX-BF16.
+
+``compile=True`` wraps the three loss phases in ``torch.compile`` (eager fallback with a warning if
+compilation fails): inductor fuses each layer's bias add, ReLU and cast to the next layer's dtype, and
+the gradient-side masks, casts and bias sums, into a few C++ loops around the batched matmuls.
+Compile is off by default in ``TrainConfig``: building the graphs takes 15-30 s on this 2-core
+machine and gives 1.2-1.8x (most for bf16 stacks; see ``bench/train_throughput.py``), so
+``recipes/train.py`` turns it on for runs of >= 20k steps and the ``session`` / ``full`` comparison
+presets set it.
 
 With ``K`` runs stacked, run ``k``'s slice of every parameter, gradient and Adam moment is exactly what
 a separate run would hold (the summed loss has block-diagonal gradients; Adam is element-wise), so
@@ -87,6 +90,7 @@ __all__ = [
 
 PRECISIONS = ("fp32", "bf16")
 MAX_WEIGHT = 100.0  # advantage-weight clamp of IQLLoss
+DENORMAL_FLUSH_EVERY = 100  # steps between zeroing Adam moments that decayed into float32's denormal range
 
 
 # ------------------------------------------------------------------------------------------ precision
@@ -811,10 +815,31 @@ class StackedIQL:
             v_actor,
         )
         self._adam_step("actor", ga)
+        if self.device.type == "cpu" and int(self.step_count) % DENORMAL_FLUSH_EVERY == 0:
+            self.flush_denormal_moments()
         self._track("loss_actor", la)
         out["loss_actor"] = la
         out["entropy"] = ent
         return out
+
+    def flush_denormal_moments(self) -> None:
+        """Set Adam moments below float32's smallest normal number to zero (every
+        ``DENORMAL_FLUSH_EVERY`` steps on a CPU).
+
+        Parameters whose gradient stays zero (weights behind dead ReLU units) have moments that decay
+        by beta1 / beta2 per step into the denormal range, where x86 CPUs compute ~100x slower; in
+        20k-step runs of 15 stacked runs ~3% of the moments were denormal and steps took 1.4-1.8x
+        longer. A moment that small moves its parameter by < 1e-30 lr, so zeroing it (what the CPU's
+        flush-to-zero mode does) changes nothing else; ``torch.set_flush_denormal(True)`` reaches only
+        threads started after it, which is why the recipes call it first thing and this runs too.
+        """
+        tiny = torch.finfo(torch.float32).tiny
+        with torch.no_grad():
+            for opt in self.opt.values():
+                for st in opt.state.values():
+                    for key in ("exp_avg", "exp_avg_sq"):
+                        t = st[key]
+                        t.masked_fill_(t.abs() < tiny, 0.0)
 
     def check_finite(self) -> tuple[str, int, int] | None:
         """(loss name, run index, step) of the earliest non-finite loss so far, or None (one host sync)."""

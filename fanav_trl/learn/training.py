@@ -116,8 +116,8 @@ class TrainConfig:
     action_margin: float = 1e-3  # dataset actions are clamped this fraction of the range inside the bounds
     device: str = "cpu"
     fused: bool = False  # the fused update of fanav_trl.learn.fused (same semantics, own sampling stream)
-    precision: str = "fp32"  # fp32 | bf16 (autocast of the network passes; fused only)
-    compile: bool = False  # torch.compile the fused loss phases (eager fallback); ~1 min to build, long runs only
+    precision: str = "fp32"  # fp32 | bf16 (bfloat16 matmuls, float32 weights and losses; fused only)
+    compile: bool = False  # torch.compile the fused loss phases (eager fallback); 15-30 s to build, long runs only
     num_threads: int | None = None  # torch.set_num_threads; None leaves torch's default
     logger: str = "csv"  # csv | tensorboard | none
     progress: bool = True
@@ -169,7 +169,7 @@ class TrainConfig:
         if self.precision not in PRECISIONS:
             bad("precision", f"use one of {', '.join(PRECISIONS)}")
         if self.precision != "fp32" and not self.fused:
-            bad("precision", "bf16 autocast is implemented in the fused update; set fused=True or precision='fp32'")
+            bad("precision", "bf16 is implemented in the fused update; set fused=True or precision='fp32'")
         if self.compile and not self.fused:
             bad("compile", "torch.compile applies to the fused update; set fused=True or compile=False")
         if self.fused and self.loss_function != "l2":
