@@ -14,7 +14,7 @@ ReLU MLPs, batch 256, twin Q), and each includes its own batch sampling:
      Adam step, ``SoftUpdate``; one batch for all three losses (its FLOPs are counted for that);
 (a') the reference Algorithm-1 update of :func:`fanav_trl.learn.training._update` (RatioReplayBuffer
      critic batch at rho = 0.015, separate actor batch);
-(b)  the fused single-run update (:mod:`fanav_trl.learn.fused`), float32 and bf16 autocast;
+(b)  the fused single-run update (:mod:`fanav_trl.learn.fused`), float32 and bf16 matmuls;
 (c)  K runs stacked (K from ``ks``; aggregate updates/s = K x steps/s), float32 and bf16;
 (d)  d3rlpy's IQL (``fit`` on the same rows) if d3rlpy is importable, else the reason it is skipped.
 
@@ -345,7 +345,7 @@ def main(argv=None):
             sync(device)
             compile_notes.append(f"{name.strip()}: {time.perf_counter() - t:.0f} s")
             rows[name] = (step, kk, fl)
-    for step, _, _ in rows.values():  # warm-up (allocator, oneDNN kernels, autocast caches)
+    for step, _, _ in rows.values():  # warm-up (allocator, oneDNN kernels, compiled graphs)
         for _ in range(3):
             step()
     ceiling = matmul_ceiling(device)

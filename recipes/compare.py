@@ -711,6 +711,28 @@ def run_compare(cfg: dict, argv: list[str]) -> dict:
     return summary
 
 
+def cpu_times() -> dict | None:
+    """Cumulative busy / idle / steal jiffies of all CPUs from ``/proc/stat`` (None where there is none).
+
+    ``steal`` is time the hypervisor gave this VM's virtual CPUs to someone else: on a shared host it
+    slows a timed run without any process here using the CPU."""
+    try:
+        f = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    user, nice, system, idle, iowait, irq, softirq, steal = (f + [0] * 8)[:8]
+    return {"busy": user + nice + system + irq + softirq, "idle": idle + iowait, "steal": steal}
+
+
+def steal_share(before: dict | None, after: dict | None) -> float | None:
+    """Share of the CPU time between two :func:`cpu_times` readings that the hypervisor stole."""
+    if not before or not after:
+        return None
+    d = {k: after[k] - before[k] for k in before}
+    total = sum(d.values())
+    return round(d["steal"] / total, 3) if total > 0 else None
+
+
 def run_train(cfg: dict, argv: list[str]) -> dict:
     """Stages 1-2 only (data, training), timed: ``train_timing.json`` in ``results/<name>/``."""
     folder = _prepare(cfg, argv, prefix="train_")
@@ -722,22 +744,23 @@ def run_train(cfg: dict, argv: list[str]) -> dict:
     data = load_dataset(dataset)
     run_root = run_root_of(cfg, dataset)
     fresh = not any(run_root.glob("*/seed_*/checkpoints/ckpt_*.pt"))  # else the rate would cover only new steps
-    t0 = time.time()
+    t0, cpu0 = time.time(), cpu_times()
     tr = stage_train(cfg, dataset, cfg["methods"], cfg["seeds"], run_root, data=data)
-    train_s = round(time.time() - t0, 1)
+    train_s, steal = round(time.time() - t0, 1), steal_share(cpu0, cpu_times())
     n, steps = len(cfg["methods"]) * len(cfg["seeds"]), int(cfg["train"]["steps"])
     tc = train_config(cfg, cfg["methods"][0], dataset, "")
     timing = {
         "runs": n, "steps": steps, "fresh_runs": fresh, "data_s": data_s, "train_s": train_s,
         "train_s_per_part": tr["seconds"], "precision": tc.precision, "compile": tc.compile,
-        "num_threads": tc.num_threads, "engine": cfg["train"]["engine"],
+        "num_threads": tc.num_threads, "engine": cfg["train"]["engine"], "cpu_steal_share": steal,
         "updates_per_s": round(n * steps / train_s, 1) if fresh else None,
         "hours_for_300k_steps": round(train_s * 300_000 / steps / 3600, 2) if fresh else None,
     }
     (folder / "train_timing.json").write_text(json.dumps(timing, indent=1))
     if fresh:
         print(f"[compare] {n} runs x {steps} steps in {train_s:.0f} s = {timing['updates_per_s']:.0f} updates/s "
-              f"aggregate; 300k steps at this rate: {timing['hours_for_300k_steps']:.2f} h")
+              f"aggregate; 300k steps at this rate: {timing['hours_for_300k_steps']:.2f} h"
+              + (f" (the hypervisor stole {100 * steal:.0f}% of the CPU meanwhile)" if steal else ""))
     else:
         print(f"[compare] {n} runs trained to {steps} steps in {train_s:.0f} s (resumed runs: no rate recorded)")
     return timing

@@ -115,6 +115,8 @@ def test_train_mode_times_fresh_runs_and_auto_precision(tmp_path, dataset):
     assert t["precision"] == ("bf16" if bf16_supported("cpu")[0] else "fp32")
     assert t["updates_per_s"] == pytest.approx(4 * 20 / t["train_s"], rel=0.01)
     assert t["hours_for_300k_steps"] == pytest.approx(t["train_s"] * 15_000 / 3600, rel=0.01)
+    assert t["cpu_steal_share"] is None or 0.0 <= t["cpu_steal_share"] <= 1.0
+    assert compare.steal_share({"busy": 10, "idle": 60, "steal": 5}, {"busy": 70, "idle": 80, "steal": 25}) == 0.2
     for m in ("bc", "iql_dm", "iql_so", "iql_ca"):  # trained, nothing evaluated
         assert len(list((tmp_path / "runs").glob(f"**/{m}/seed_0/actor.pt"))) == 1, m
     assert (out / "train_command.txt").is_file() and not (out / "table.csv").exists()

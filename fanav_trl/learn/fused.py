@@ -124,7 +124,7 @@ def bf16_supported(device: str | torch.device = "cpu") -> tuple[bool, str]:
 
 
 def check_precision(precision: str, device: str | torch.device = "cpu") -> torch.dtype | None:
-    """The autocast dtype for ``precision`` ("fp32" -> None, "bf16" -> bfloat16), or a one-line error."""
+    """The low-precision matmul dtype for ``precision`` ("fp32" -> None, "bf16" -> bfloat16), or a one-line error."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision={precision!r} is not supported; use one of {', '.join(PRECISIONS)}")
     if precision == "fp32":
@@ -518,7 +518,7 @@ class StackedIQL:
                 f"the fused update implements loss_function='l2' only (got {loss_function!r}); "
                 "use fused=False for other TD losses"
             )
-        self.autocast_dtype = check_precision(precision, self.device)
+        self.lowp_dtype = check_precision(precision, self.device)
         self.precision = precision
         self.gamma, self.expectile, self.beta = float(gamma), float(expectile), float(temperature)
         self.tau = 1.0 - (1.0 - float(tau))  # the weight SoftUpdate's lerp uses
@@ -529,7 +529,7 @@ class StackedIQL:
         def on_device(ts):  # plain tensors: the gradients are computed by hand (mlp_backward)
             return [t.to(self.device) for t in ts]
 
-        lowp = self.autocast_dtype
+        lowp = self.lowp_dtype
         self.actor = on_device(_stack_linear(actor_params, None))
         self.opt = {"actor": _adam(self.actor, lr)}
         self.dtypes = {"actor": layer_dtypes(self.actor, lowp, self.device)}

@@ -5,7 +5,7 @@
 #     pass dataset=data/SEnv1_200k to reuse them (else they are collected into data/compare_...);
 #   BC alone on those rows: 67 / 82 / 84 % success on SEnv1's 100 validation tasks after
 #     10k / 20k / 40k updates (data policy: 89 %), so 30k updates make a credible baseline;
-#   training: 15 IQL runs side by side (bf16 autocast, torch.compile) + 5 BC runs side by side;
+#   training: 15 IQL runs side by side (bf16, torch.compile) + 5 BC runs side by side;
 #   evaluation: every final actor once on 3 x 50 tasks of each room, two policies at a time.
 description: >-
   One sitting: the paper's 200k-transition SEnv1 dataset (9:1, LiDAR demonstrator), 30k updates per
