@@ -24,14 +24,22 @@ updates/s and as a ratio to (a). FLOPs per update are counted from the layer siz
 forward, weight and input gradients) and turned into achieved GFLOP/s, against a matmul ceiling
 measured in the same run (fp32 and bf16; one large ``mm`` and the ``bmm`` shape the updates use).
 
-Measured on this machine (2026-12-13, ``threads=1 compile=1``, the other core running
-``bench/eval_throughput.py``): (a) 46.0 updates/s; (a') 0.93x; (b) fp32 1.78x, bf16 2.13x, compiled
-bf16 2.38x; (c) K=5 fp32 2.03x, bf16 3.57x; K=20 fp32 1.98x, bf16 3.83x, compiled 3.90x (179.5
-updates/s); d3rlpy not installed in that env (an earlier run: d3rlpy 2.8.1 0.95x). 0.683 GFLOP per
-update (all rows); ceiling fp32 142, bf16 888 GFLOP/s. Floor analysis of that run: the best row
-spends 5.57 ms per update, 0.77 ms of it matmul time at the ceiling; the 10x target needs 2.2 ms.
-With ``threads=2`` while other jobs held the cores, every row collapsed (stock 6 updates/s: OpenMP
-threads waiting for a core) -- run this on an idle machine, or use threads=1 on a shared one.
+The ``(c)  protocol`` rows are the comparison's 20 runs as ``recipes/compare.py`` trains them (one
+stack of the 15 IQL runs, one of the 5 BC runs); their FLOPs per update are the 20 runs' mean.
+
+Measured on this machine (2026-12-13, ``threads=2 compile=1 ks=5,20``, in a venv with d3rlpy 2.8.1,
+no other job, 0.0% CPU steal): (a) 64.2 updates/s; (a') 0.88x; (b) fp32 2.11x (compiled 2.42x),
+bf16 2.35x (compiled 2.73x); (c) K=5 bf16 3.94x; K=20 bf16 4.01x (compiled 5.72x); protocol 15 IQL
++ 5 BC bf16 5.21x, compiled **7.86x** (504.9 updates/s); (d) d3rlpy 0.69x. Ceiling fp32 306, bf16
+922 GFLOP/s. Three earlier runs the same day (no d3rlpy) gave (b) bf16 compiled 3.12-3.87x and the
+protocol compiled 7.92-8.47x: the machine is shared and the spread between runs is ~15%.
+Floor analysis of the d3rlpy run: the protocol row spends 1.98 ms per update, 0.59 ms of it matmul
+time at the ceiling; the 10x target needs 1.56 ms. What remains (1.39 ms) is measured in
+``StackedIQL``'s profile: the batched matmuls themselves run at 600-700 GFLOP/s in place (transposed
+weight-gradient products ~0.6x of the plain layout), Adam over 4.6M stacked parameters is memory-bound
+(~4.3 ms per protocol step), and the fused elementwise loops (bias + ReLU + casts, masks, bias sums)
+take ~10 ms per protocol step. A single run (K = 1) is bound by per-call costs instead: a bf16
+oneDNN ``bmm`` costs ~45 us whatever its size.
 """
 
 from __future__ import annotations
@@ -278,6 +286,15 @@ def matmul_ceiling(device):
     return out
 
 
+def cpu_steal() -> tuple[int, int] | None:
+    """(steal, total) jiffies of all CPUs from /proc/stat: time the hypervisor gave to other guests."""
+    try:
+        f = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    except (OSError, ValueError):
+        return None
+    return f[7], sum(f)
+
+
 def timed(step, device, seconds, min_steps=3):
     sync(device)
     t, n = time.perf_counter(), 0
@@ -348,29 +365,34 @@ def main(argv=None):
     for step, _, _ in rows.values():  # warm-up (allocator, oneDNN kernels, compiled graphs)
         for _ in range(3):
             step()
+    steal0 = cpu_steal()
     ceiling = matmul_ceiling(device)
     rates = {name: [] for name in rows}
     for _ in range(o["rounds"]):
         for name, (step, _, _) in rows.items():
             rates[name].append(timed(step, device, o["seconds"]))
+    steal1 = cpu_steal()
     base = None
-    print(f"\n{'update':<40} {'updates/s':>10} {'x (a)':>7} {'GFLOP/upd':>10} {'GFLOP/s':>8}")
+    print(f"\n{'update':<44} {'updates/s':>10} {'x (a)':>7} {'GFLOP/upd':>10} {'GFLOP/s':>8}")
     for name, (_step, k, fl) in rows.items():
         steps_s = statistics.median(rates[name])
         ups = steps_s * k
         base = ups if base is None else base
         gf = fl * steps_s / 1e9
-        print(f"{name:<40} {ups:>10.1f} {ups / base:>7.2f} {fl / k / 1e9:>10.3f} {gf:>8.1f}")
+        print(f"{name:<44} {ups:>10.1f} {ups / base:>7.2f} {fl / k / 1e9:>10.3f} {gf:>8.1f}")
     if device.type == "cpu":
         d_rate, d_note = d3rlpy_iql(data, o["d3rlpy_steps"])
         if d_rate is None:
             print(f"(d)  d3rlpy IQL: skipped -- {d_note}")
         else:
-            print(f"{'(d)  d3rlpy IQL':<40} {d_rate:>10.1f} {d_rate / base:>7.2f}   ({d_note})")
+            print(f"{'(d)  d3rlpy IQL':<44} {d_rate:>10.1f} {d_rate / base:>7.2f}   ({d_note})")
     print(
         "\nmatmul ceiling (best of 5 x 0.3 s): "
         + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in ceiling.items())
     )
+    if steal0 and steal1 and steal1[1] > steal0[1]:
+        share = (steal1[0] - steal0[0]) / (steal1[1] - steal0[1])
+        print(f"CPU time the hypervisor stole while timing: {100 * share:.1f}% (shared host; 0 on a quiet one)")
     if compile_notes:
         print("torch.compile build time (three loss phases + 3 steps): " + "; ".join(compile_notes))
     spread = {n: (min(r), max(r)) for n, r in rates.items()}
@@ -418,7 +440,7 @@ def floor_analysis(rows, rates, base, ceiling):
                ("(b) bf16 >= 4x (a)", best("(b)", "bf16"), 4.0),
                ("(c) 20 runs bf16 >= 10x (a)", best("(c)  protocol", "bf16"), 10.0)]
     print("\nfloor analysis (per update: T measured, M = matmul FLOPs / ceiling, T - M = everything else)")
-    print(f"{'target':<28} {'row':<32} {'needs upd/s':>11} {'has':>7} {'needs GFLOP/s':>13} "
+    print(f"{'target':<28} {'row':<42} {'needs upd/s':>11} {'has':>7} {'needs GFLOP/s':>13} "
           f"{'ceiling':>8} {'T ms':>7} {'M ms':>6} {'T-M ms':>7}")
     for label, name, factor in targets:
         if name is None:
@@ -430,7 +452,7 @@ def floor_analysis(rows, rates, base, ceiling):
         c = ceil_of(name)
         t_ms = 1e3 / rate(name)
         m_ms = 1e3 * f_upd / (c * 1e9) if c else float("nan")
-        print(f"{label:<28} {name.strip():<32} {need:>11.1f} {rate(name):>7.1f} {need * f_upd / 1e9:>13.1f} "
+        print(f"{label:<28} {name.strip():<42} {need:>11.1f} {rate(name):>7.1f} {need * f_upd / 1e9:>13.1f} "
               f"{c or float('nan'):>8.0f} {t_ms:>7.2f} {m_ms:>6.2f} {t_ms - m_ms:>7.2f}")
     name = best("(c)  protocol", "bf16") or best("(c)  protocol", "fp32")
     if name is not None:
