@@ -39,7 +39,8 @@ time at the ceiling; the 10x target needs 1.56 ms. What remains (1.39 ms) is mea
 weight-gradient products ~0.6x of the plain layout), Adam over 4.6M stacked parameters is memory-bound
 (~4.3 ms per protocol step), and the fused elementwise loops (bias + ReLU + casts, masks, bias sums)
 take ~10 ms per protocol step. A single run (K = 1) is bound by per-call costs instead: a bf16
-oneDNN ``bmm`` costs ~45 us whatever its size.
+oneDNN ``bmm`` costs ~45 us whatever its size. Run it on an idle machine: while other jobs hold the
+cores, OpenMP threads wait for one and every row collapses (``threads=1`` is steadier when shared).
 """
 
 from __future__ import annotations
