@@ -208,6 +208,7 @@ def fused_protocol(data, device, precision, compile_=False, seeds=5):
             out.update({f"{k}_{i}": v for k, v in eng.step(*sampler.sample()).items()})
         return out
 
+    step.engines = [eng for eng, _ in parts]  # for bench/train_profile.py
     return step, len(iql) + len(bc), sum(eng.flops_per_step(BATCH) for eng, _ in parts)
 
 
@@ -316,6 +317,7 @@ def main(argv=None):
     device = torch.device(o["device"])
     if device.type == "cpu":
         torch.set_flush_denormal(True)  # as the training recipes do, before any thread starts
+        F.retain_freed_memory()  # as the training recipes do (every row gains from it)
         torch.set_num_threads(o["threads"])
     bf16_ok, why = F.bf16_supported(device)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0

@@ -85,6 +85,7 @@ from fanav_trl.evaluate import (  # noqa: E402
     room_rates,
     write_table,
 )
+from fanav_trl.learn.fused import retain_freed_memory  # noqa: E402
 from fanav_trl.stats import (  # noqa: E402
     overall_paired_difference,
     overall_rate_interval,
@@ -869,6 +870,7 @@ def main(argv=None) -> int:
     # flush-to-zero before any thread starts (threads inherit it): denormal float32 arithmetic is ~100x
     # slower on x86, and long training runs grow denormal Adam moments (see StackedIQL.flush_denormal_moments)
     torch.set_flush_denormal(True)
+    retain_freed_memory()  # no per-step page faults on the step's MB-sized tensors (glibc)
     torch.set_num_threads(max(1, int(cfg["train"]["num_threads"] or 1)))
     try:
         if cfg["mode"] in ("compare", "both"):

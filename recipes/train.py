@@ -46,6 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import yaml  # noqa: E402
 
+from fanav_trl.learn.fused import retain_freed_memory  # noqa: E402
 from fanav_trl.learn.training import TrainConfig, train, train_seeds  # noqa: E402
 
 # runs at least this long get torch.compile unless compile= is given (building takes 15-30 s on 2 cores)
@@ -159,6 +160,7 @@ def main(argv: list[str] | None = None):
     # flush-to-zero before any thread starts (threads inherit it): denormal float32 arithmetic is ~100x
     # slower on x86, and long runs grow denormal Adam moments (see StackedIQL.flush_denormal_moments)
     torch.set_flush_denormal(True)
+    retain_freed_memory()  # no per-step page faults on the step's MB-sized tensors (glibc)
     argv = sys.argv[1:] if argv is None else argv
     cfg, seeds = parse_cli(argv)
     vectorized = vectorized_flag(argv)

@@ -289,6 +289,39 @@ class _Kill(Exception):
     pass
 
 
+_FAULTS = """
+import resource, sys, torch
+from fanav_trl.learn.fused import retain_freed_memory
+if sys.argv[1] == "1":
+    assert retain_freed_memory()
+def once():  # what a step does: allocate, fill and free a few MB-sized tensors
+    ts = [torch.ones(2**21) for _ in range(4)]  # 4 x 8 MiB
+    del ts
+once()
+f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(20):
+    once()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+"""
+
+
+@pytest.mark.skipif(__import__("platform").libc_ver()[0] != "glibc", reason="mallopt is glibc's")
+def test_retained_memory_stops_per_step_page_faults():
+    """20 rounds of 4 x 8 MiB tensors (8192 pages of 4 KiB per round): after retain_freed_memory()
+    the rounds reuse the freed blocks, so all 20 together fault in fewer pages than one round needs.
+    (With glibc's defaults the count varies from run to run with where the blocks land: 10k-163k
+    here, the upper figure being every page of every round; so only the retained side is asserted.)"""
+    import subprocess
+    import sys
+
+    def faults(flag):  # "0" leaves glibc's defaults (kept for running by hand)
+        out = subprocess.run([sys.executable, "-c", _FAULTS, flag], capture_output=True, text=True, check=True)
+        return int(out.stdout.split()[-1])
+
+    pages_per_round = 4 * (8 << 20) // 4096
+    assert faults("1") < pages_per_round
+
+
 def test_fused_run_kill_and_resume_equals_uninterrupted(tmp_path, data):
     base = dict(method="iql_ca", steps=60, seed=3, fused=True, **TINY)
     a = train(TrainConfig(run_dir=str(tmp_path / "a"), **base), data)

@@ -86,6 +86,7 @@ __all__ = [
     "StackedSampler",
     "StackedIQL",
     "mlp_flops",
+    "retain_freed_memory",
 ]
 
 PRECISIONS = ("fp32", "bf16")
@@ -135,6 +136,32 @@ def check_precision(precision: str, device: str | torch.device = "cpu") -> torch
             f"precision='bf16' needs native bfloat16 on {torch.device(device)} ({why}); use precision='fp32'"
         )
     return torch.bfloat16
+
+
+def retain_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 1 << 30) -> bool:
+    """Ask glibc's ``malloc`` to keep freed CPU blocks for reuse instead of handing them back to the OS.
+
+    Every fused step allocates and frees the same few-MB activation and gradient tensors. glibc serves
+    blocks above its mmap threshold with fresh ``mmap`` pages and trims the heap top after large
+    frees, so each step page-faults (and the kernel zeroes) those megabytes again: in the 20-run
+    protocol stack that was ~800k minor faults per 100 steps and ~18% of the step time
+    (``bench/train_profile.py retain=0`` vs ``retain=1``). Raising both thresholds (``mallopt``) keeps
+    the blocks in the heap. A process-wide setting, like ``torch.set_flush_denormal``: the recipes call
+    it first thing. Returns False (and changes nothing) where the C library is not glibc.
+    """
+    import ctypes
+    import platform
+
+    if platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    ok_mmap = libc.mallopt(M_MMAP_THRESHOLD, int(mmap_threshold))
+    ok_trim = libc.mallopt(M_TRIM_THRESHOLD, int(trim_threshold))
+    return bool(ok_mmap and ok_trim)
 
 
 # ------------------------------------------------------------------------------------------ networks
