@@ -27,20 +27,23 @@ measured in the same run (fp32 and bf16; one large ``mm`` and the ``bmm`` shape 
 The ``(c)  protocol`` rows are the comparison's 20 runs as ``recipes/compare.py`` trains them (one
 stack of the 15 IQL runs, one of the 5 BC runs); their FLOPs per update are the 20 runs' mean.
 
-Measured on this machine (2026-12-13, ``threads=2 compile=1 ks=5,20``, in a venv with d3rlpy 2.8.1,
-no other job, 0.0% CPU steal): (a) 64.2 updates/s; (a') 0.88x; (b) fp32 2.11x (compiled 2.42x),
-bf16 2.35x (compiled 2.73x); (c) K=5 bf16 3.94x; K=20 bf16 4.01x (compiled 5.72x); protocol 15 IQL
-+ 5 BC bf16 5.21x, compiled **7.86x** (504.9 updates/s); (d) d3rlpy 0.69x. Ceiling fp32 306, bf16
-922 GFLOP/s. Three earlier runs the same day (no d3rlpy) gave (b) bf16 compiled 3.12-3.87x and the
-protocol compiled 7.92-8.47x: the machine is shared and the spread between runs is ~15%.
-Floor analysis of the d3rlpy run: the protocol row spends 1.98 ms per update, 0.59 ms of it matmul
-time at the ceiling; the 10x target needs 1.56 ms. What remains (1.39 ms) is measured in
-``StackedIQL``'s profile: the batched matmuls themselves run at 600-700 GFLOP/s in place (transposed
-weight-gradient products ~0.6x of the plain layout), Adam over 4.6M stacked parameters is memory-bound
-(~4.3 ms per protocol step), and the fused elementwise loops (bias + ReLU + casts, masks, bias sums)
-take ~10 ms per protocol step. A single run (K = 1) is bound by per-call costs instead: a bf16
-oneDNN ``bmm`` costs ~45 us whatever its size. Run it on an idle machine: while other jobs hold the
-cores, OpenMP threads wait for one and every row collapses (``threads=1`` is steadier when shared).
+Measured on this machine (2026-12-15, ``threads=2 compile=1 ks=5,20``, in a venv with d3rlpy 2.8.1,
+no other job, 0.2% CPU steal; two runs, ``results/train_throughput/``): (a) 91.0 / 95.4 updates/s;
+(b) fp32 2.02x / 1.97x (compiled 2.57x / 2.29x), bf16 compiled 3.17x / 2.81x; (c) K=20 bf16
+compiled 6.89x / 6.97x; protocol 15 IQL + 5 BC bf16 compiled **8.01x / 8.36x** (728.5 / 797.7
+updates/s); (d) d3rlpy 1.00x / 0.85x. Ceiling fp32 324-332, bf16 2093-2107 GFLOP/s (mm 2048^3).
+Where the protocol step's time goes is ``bench/train_profile.py``'s job: of 23-26 ms per step
+(20 updates), the batched matmuls take ~10.4 ms (~1000 GFLOP/s in place: the 256x256 layers at
+1300-1450, the thin 40/42-input layers at 400-540, the 4-output actor layers at 40-50), Adam and
+the target lerp ~3.4 ms (memory-bound: 140 MB per step at ~40 GB/s, what a plain copy gets),
+inductor's fused elementwise loops ~7 ms and the compiled graphs' Python wrappers and guards ~4 ms.
+The 10x target needs 1.05-1.10 ms per update (21-22 ms per step), the 1.5 h target 0.90 ms (18 ms per
+step): the matmuls as oneDNN runs these shapes plus Adam at the memory bandwidth already take
+~14 ms of those 18. A single run (K = 1) is bound by per-call costs: a bf16 oneDNN ``bmm`` of one
+256x256x256 product costs ~52 us (two: ~56 us), a float32 one ~123 us, so ~30 matmul calls and
+~25 compiled loops take ~3.5 ms per update where 4x needs 2.6-2.75 ms. Run it on an idle machine:
+while other jobs hold the cores, OpenMP threads wait for one and every row collapses (``threads=1``
+is steadier when shared).
 """
 
 from __future__ import annotations
