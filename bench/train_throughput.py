@@ -34,9 +34,10 @@ compiled 6.89x / 6.97x; protocol 15 IQL + 5 BC bf16 compiled **8.01x / 8.36x** (
 updates/s); (d) d3rlpy 1.00x / 0.85x. Ceiling fp32 324-332, bf16 2093-2107 GFLOP/s (mm 2048^3).
 Where the protocol step's time goes is ``bench/train_profile.py``'s job: of 23-26 ms per step
 (20 updates), the batched matmuls take ~10.4 ms (~1000 GFLOP/s in place: the 256x256 layers at
-1300-1450, the thin 40/42-input layers at 400-540, the 4-output actor layers at 40-50), Adam and
+1290-1440, the thin 40/42-input layers at 390-540, the 4-output actor layers at 30-55), Adam and
 the target lerp ~3.4 ms (memory-bound: 140 MB per step at ~40 GB/s, what a plain copy gets),
-inductor's fused elementwise loops ~7 ms and the compiled graphs' Python wrappers and guards ~4 ms.
+inductor's fused elementwise loops ~7 ms, sampling ~0.9 ms, and the compiled graphs' Python
+wrappers, guards and small ops ~4 ms.
 The 10x target needs 1.05-1.10 ms per update (21-22 ms per step), the 1.5 h target 0.90 ms (18 ms per
 step): the matmuls as oneDNN runs these shapes plus Adam at the memory bandwidth already take
 ~14 ms of those 18. A single run (K = 1) is bound by per-call costs: a bf16 oneDNN ``bmm`` of one
