@@ -18,6 +18,9 @@ own entry) and sums the operators' self CPU time into categories:
 * ``other``: every other operator; ``host`` is the wall time no operator accounts for (Python,
   dispatch, the compiled graphs' guards).
 
+CPU only (the categories are the CPU kernels'; on a GPU, ``torch.profiler`` with CUDA activity is
+the tool). Measured 2026-12-15 on this machine: ``results/train_throughput/2026-12-15_profile.txt``.
+
 It then sets the step time the full preset's 1.5 h target needs (20 updates in 18 ms) against the
 two parts no schedule of this update avoids: the matmuls at the ceiling measured in the same run,
 and Adam, which must move 28 bytes per parameter (read param, grad and two moments, write three);
