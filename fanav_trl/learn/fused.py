@@ -24,6 +24,8 @@ plain Adam optimizers. This module computes the same Algorithm-1 step on raw ten
   optimizer's own state); target nets are updated with ``torch._foreach_lerp_``;
 * no host synchronisation inside a step: the losses stay on the device, non-finite losses set a
   device-side "first bad step" per loss that the caller reads every N steps;
+* on glibc, :func:`retain_freed_memory` (the recipes call it) keeps the step's freed MB-sized tensors
+  in the heap, so a step does not page-fault them in again;
 * batches are drawn by :class:`StackedSampler` straight from one flat row storage with
   ``torch.rand`` on one generator per run (same ratio semantics as ``RatioReplayBuffer``: per batch
   ``floor(rho B) + Bernoulli(frac)`` collision rows, exp rows first, ``is_exp`` from the source).
@@ -144,8 +146,8 @@ def retain_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 1 
     Every fused step allocates and frees the same few-MB activation and gradient tensors. glibc serves
     blocks above its mmap threshold with fresh ``mmap`` pages and trims the heap top after large
     frees, so each step page-faults (and the kernel zeroes) those megabytes again: in the 20-run
-    protocol stack that was ~800k minor faults per 100 steps and ~18% of the step time
-    (``bench/train_profile.py retain=0`` vs ``retain=1``). Raising both thresholds (``mallopt``) keeps
+    protocol stacks that was ~4k minor faults (16 MB) per step, and keeping the blocks made the step
+    ~15% faster (``bench/train_profile.py retain=0`` vs ``retain=1``). Raising both thresholds (``mallopt``) keeps
     the blocks in the heap. A process-wide setting, like ``torch.set_flush_denormal``: the recipes call
     it first thing. Returns False (and changes nothing) where the C library is not glibc.
     """
