@@ -14,7 +14,8 @@ own entry) and sums the operators' self CPU time into categories:
   FLOPs (``StackedIQL.flops_per_step``);
 * ``elementwise``: inductor's compiled loops (``cpp_fused_*``) or, eagerly, the aten element-wise ops;
 * ``adam``: ``_fused_adam_`` (plus the step counters' ``_foreach_add_``) and the target nets' ``lerp_``;
-* ``sampling``: ``rand``, the index arithmetic and the row ``index_select`` of ``StackedSampler``;
+* ``sampling`` (compiled runs only): ``rand``, the index arithmetic and the row ``index_select`` of
+  ``StackedSampler``, plus the engine's few eager bookkeeping ops of the same names;
 * ``other``: every other operator; ``host`` is the wall time no operator accounts for (Python,
   dispatch, the compiled graphs' guards).
 
@@ -53,11 +54,11 @@ SAMPLING = ("aten::rand", "aten::index_select", "aten::lt", "aten::mul", "aten::
 def category(name: str, compiled: bool) -> str:
     if name in MATMUL:
         return "matmul"
-    if name.startswith("cpp_fused") or name.startswith("graph_") or "fused_" in name and "adam" not in name:
+    if name.startswith(("cpp_fused", "graph_")) or ("fused_" in name and "adam" not in name):
         return "elementwise"
     if name in ADAM:
         return "adam"
-    if name in SAMPLING and compiled:  # eagerly these ops are also the losses' element-wise work
+    if name in SAMPLING and compiled:  # compiled, these eager ops are the sampler's (and _track's where)
         return "sampling"
     if name.startswith("aten::") and not compiled:
         return "elementwise"
@@ -116,8 +117,8 @@ def main(argv=None):
         per_cat[c] += ev.self_cpu_time_total / 1e3 / opts["steps"]  # ms per step
         per_op[(c, ev.key)] += ev.self_cpu_time_total / 1e3 / opts["steps"]
     accounted = sum(per_cat.values())
-    # The profiler sums self time over both OpenMP-parallel ops and the caller thread; ops run on
-    # the caller thread (intra-op threads are not separate events), so the sum is wall-comparable.
+    # Every op is recorded once, on the calling thread (its OpenMP workers are not separate events),
+    # so the self times add up to at most the wall time; the rest is host time between ops.
     per_cat["host"] = max(wall * 1e3 - accounted, 0.0)
 
     print(f"protocol step: {n_runs} runs (15 IQL + 5 BC), {opts['precision']}, compile={compiled}, "
@@ -144,8 +145,9 @@ def main(argv=None):
     print(f"\nmatmul: {flops / 1e9:.2f} GFLOP per step, {mm_in_place:.0f} GFLOP/s in place; "
           f"ceiling in this run {ceil:.0f} GFLOP/s -> {flops / ceil / 1e6:.2f} ms/step at the ceiling")
     adam_ms = per_cat["adam"]
+    adam_gbs = adam_bytes / max(adam_ms * 1e-3, 1e-9) / 1e9
     print(f"Adam: {n_params / 1e6:.2f} M stacked parameters x 28 B = {adam_bytes / 1e6:.0f} MB per step in "
-          f"{adam_ms:.2f} ms = {adam_bytes / (adam_ms * 1e-3) / 1e9:.1f} GB/s (a 64 MiB copy_ runs at {bw:.1f})")
+          f"{adam_ms:.2f} ms = {adam_gbs:.1f} GB/s (a 64 MiB copy_ runs at {bw:.1f})")
     print(f"1.5 h for the full preset needs {need * 1e3:.2f} ms per protocol step; matmuls at the ceiling "
           f"plus Adam as measured take {flops / ceil / 1e6 + adam_ms:.2f} ms, matmuls as they run here "
           f"plus Adam {per_cat['matmul'] + adam_ms:.2f} ms")
