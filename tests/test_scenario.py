@@ -1,13 +1,28 @@
 """Room files: the loader's one-line errors and the shipped rooms' task-set constraints."""
 
+import copy
+import dataclasses
 import math
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from fanav_trl.sim.grid import Grid, check_reachable
-from fanav_trl.sim.scenario import ScenarioError, load_robot, load_scenario
+from fanav_trl.sim.scenario import (
+    Box,
+    Scenario,
+    ScenarioError,
+    Task,
+    load_robot,
+    load_scenario,
+    resolve_file,
+    scenario_from_dict,
+    scenario_to_dict,
+    suite_rooms,
+)
 
 ROOMS = ("SEnv1", "SEnv2", "SEnv3")
 MIN_DIST = {"SEnv1": 3.0, "SEnv2": 2.5, "SEnv3": 3.0}
@@ -151,3 +166,247 @@ def test_navenv_refuses_unreachable_fixed_tasks(tmp_path):
         NavEnv(sc, num_envs=2, tasks="trial:0")
     msg = _one_line(e)
     assert "task 1 goal" in msg and "not reachable" in msg
+
+
+# -- malformed fields: scenario_from_dict is the one validator --------------------------------
+SENV1 = Path(__file__).resolve().parents[1] / "envs" / "SEnv1.yaml"
+FIELDS = ["name", "description", "size", "wall_thickness", "obstacle_height", "walls", "boxes", "cylinders", "tasks"]
+
+
+def _senv1(n_trial: int = 2, n_val: int = 3) -> dict:
+    """SEnv1's parsed file with its task sets cut to 3 x ``n_trial`` + ``n_val`` tasks (fast checks)."""
+    d = yaml.safe_load(SENV1.read_text())
+    d["tasks"]["trials"] = [trial[:n_trial] for trial in d["tasks"]["trials"]]
+    d["tasks"]["validation"] = d["tasks"]["validation"][:n_val]
+    return d
+
+
+def _error(data, source="mutant.yaml", **kw) -> str:
+    with pytest.raises(ScenarioError) as e:
+        scenario_from_dict(data, source, **kw)
+    msg = _one_line(e)
+    assert msg.startswith(f"{source}: "), msg
+    return msg
+
+
+@pytest.mark.parametrize("field, value, expected", [
+    ("boxes", -1.0, "field boxes must be a list of [x, y, sx, sy, yaw] items, got -1.0"),
+    ("cylinders", -1.0, "field cylinders must be a list of [x, y, r] items, got -1.0"),
+    ("wall_thickness", "abc", "field wall_thickness must be a finite number > 0 (metres), got 'abc'"),
+    ("wall_thickness", math.nan, "field wall_thickness must be a finite number > 0 (metres), got nan"),
+    ("wall_thickness", -1.0, "field wall_thickness must be a finite number > 0 (metres), got -1.0"),
+])
+def test_reported_malformed_senv1_files_are_one_line_errors(tmp_path, field, value, expected):
+    d = yaml.safe_load(SENV1.read_text())
+    d[field] = value
+    path = tmp_path / "SEnv1.yaml"
+    path.write_text(yaml.safe_dump(d))  # NaN is written as .nan, 'abc' as abc
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(path)
+    msg = _one_line(e)
+    assert msg.startswith(f"{path}: {expected}; "), msg  # file, field and value, then the fix
+
+
+def _set(path, value):
+    def mutate(d):
+        node = d
+        for k in path[:-1]:
+            node = node[k]
+        node[path[-1]] = value
+    return mutate
+
+
+@pytest.mark.parametrize("mutate, expected", [
+    (_set(("name",), ""), "field name must be a non-empty string, got ''"),
+    (_set(("name",), 3), "field name must be a non-empty string, got 3"),
+    (_set(("description",), ["a"]), "field description must be a string"),
+    (_set(("size",), "12"), "field size must be a list of 2 numbers [W, H], got '12'"),
+    (_set(("size",), [10.0, math.inf]), "field size must be a list of 2 finite numbers [W, H], got [10.0, inf]"),
+    (_set(("size",), [10.0, 0.0]), "field size must be positive metres [W, H], got [10.0, 0.0]"),
+    (_set(("size",), [10.0, True]), "field size must be a list of 2 numbers"),
+    (_set(("obstacle_height",), None), "field obstacle_height must be a finite number > 0 (metres), got None"),
+    (_set(("obstacle_height",), 10**400), "field obstacle_height must be a finite number > 0"),
+    (_set(("walls", 1), [1.0, 2.0, 1.0, 2.0]), "field walls[1] must have a non-zero finite length"),
+    (_set(("walls", 1), [[1, 2]]), "field walls[1] must be a list of 4 numbers [x0, y0, x1, y1]"),
+    (_set(("boxes", 2, 3), 0.0), "field boxes[2] must have sizes sx, sy > 0, got [8.3, 2.3, 1.4, 0.0, 0.4]"),
+    (_set(("boxes", 2, 2), math.inf), "field boxes[2] must be a list of 5 finite numbers [x, y, sx, sy, yaw]"),
+    (_set(("boxes", 2, 4), math.nan), "field boxes[2] must be a list of 5 finite numbers"),
+    (_set(("cylinders", 0, 2), 0.0), "field cylinders[0] must have a radius r > 0 (metres), got [5.0, 4.7, 0.0]"),
+    (_set(("cylinders", 0), [5.0, 4.7]), "field cylinders[0] must be a list of 3 numbers [x, y, r]"),
+    (_set(("tasks",), [1]), "field tasks must be a mapping with seed, trials and validation, got [1]"),
+    (_set(("tasks", "trials"), {}), "field tasks.trials must be a list of trial items, got {}"),
+    (_set(("tasks", "trials"), [5]), "field tasks.trials[0] must be a list of tasks"),
+    (_set(("tasks", "trials", 1, 0, 2), math.inf), "field tasks.trials[1][0] must be a list of 5 finite numbers"),
+    (_set(("tasks", "validation"), 1.0), "field tasks.validation must be a list of task items, got 1.0"),
+    (_set(("tasks", "validation", 2), "abc"), "field tasks.validation[2] must be a list of 5 numbers"),
+    (_set(("tasks", "seed"), "abc"), "field tasks.seed must be an integer or null, got 'abc'"),
+    (_set(("tasks", "seed"), 1.5), "field tasks.seed must be an integer or null, got 1.5"),
+    (_set(("tasks", "seed"), True), "field tasks.seed must be an integer or null, got True"),
+    (_set(("szie",), [1, 2]), f"unknown field 'szie'; known fields: {FIELDS}; remove or rename it"),
+    (_set(("tasks", "trails"), []), "unknown field 'tasks.trails'; known fields: ['seed', 'trials', 'validation']"),
+    (lambda d: d.pop("size"), "missing field 'size'"),
+])
+def test_every_malformed_field_is_named(mutate, expected):
+    d = _senv1()
+    mutate(d)
+    assert expected in _error(d)
+    assert "top level must be a mapping" in _error([1, 2])
+
+
+JUNK = [-1.0, 0, 0.0, -0.0, math.nan, math.inf, -math.inf, 1e308, -1e308, 10**400, True, "abc", "", "1.0", [], {},
+        None, [1], [[1, 2]], [[[1.0]]], [math.nan] * 5, [[1.0, 2.0, 3.0, 4.0, 5.0]], {"a": 1}, [[0.0] * 5] * 2]
+
+
+def _slots(node, prefix=()):
+    """Paths (key/index tuples) of every value below ``node``."""
+    items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, list) else ()
+    out = []
+    for k, v in items:
+        out.append((*prefix, k))
+        out.extend(_slots(v, (*prefix, k)))
+    return out
+
+
+def _mutate(d: dict, rng: np.random.Generator) -> str:
+    """Apply one random mutation to ``d`` in place; return the top-level field it touched."""
+    key = FIELDS[rng.integers(len(FIELDS))] if rng.random() < 0.95 else "szie"
+    if key not in d:
+        d[key] = JUNK[rng.integers(len(JUNK))]
+        return key
+    slots = [(key,)] + _slots(d[key], (key,))
+    path = slots[rng.integers(len(slots))]
+    parent = d
+    for k in path[:-1]:
+        parent = parent[k]
+    k, value = path[-1], parent[path[-1]]
+    op = rng.integers(5)
+    if op == 0:  # delete the field / list item
+        del parent[k]
+    elif op == 1 and isinstance(value, list) and value:  # truncate the list
+        parent[k] = value[: rng.integers(len(value))]
+    elif op == 2 and isinstance(value, list):  # append a junk item
+        value.append(copy.deepcopy(JUNK[rng.integers(len(JUNK))]))
+    elif op == 3 and isinstance(value, float):  # change a number: negate, zero, blow up or shift it
+        parent[k] = [-value, 0.0 * value, value * 1e300, value + float(rng.normal(0.0, 5.0))][rng.integers(4)]
+    else:  # replace by junk
+        parent[k] = copy.deepcopy(JUNK[rng.integers(len(JUNK))])
+    return key
+
+
+def _assert_sane(sc: Scenario) -> None:
+    sizes = [sc.width, sc.height, sc.wall_thickness, sc.obstacle_height]
+    sizes += [s for b in sc.boxes for s in (b.sx, b.sy)] + [c.r for c in sc.cylinders]
+    assert all(isinstance(v, float) and math.isfinite(v) and v > 0 for v in sizes), sizes
+    numbers = [v for b in sc.boxes for v in (b.x, b.y, b.yaw)] + [v for c in sc.cylinders for v in (c.x, c.y)]
+    numbers += [v for w in sc.walls for v in w] + [v for t in sc.validation for v in t.as_list()]
+    numbers += [v for trial in sc.trials for t in trial for v in t.as_list()]
+    assert all(isinstance(v, float) and math.isfinite(v) for v in numbers)
+    assert all(math.hypot(x1 - x0, y1 - y0) > 0 for x0, y0, x1, y1 in sc.walls)
+    assert isinstance(sc.name, str) and sc.name and isinstance(sc.description, str)
+    assert sc.task_seed is None or type(sc.task_seed) is int
+
+
+def test_seeded_mutations_give_a_sane_scenario_or_a_scenario_error():
+    rng = np.random.default_rng(2024)
+    base = _senv1()
+    outcomes = {"ok": 0, "error": 0}
+    touched = set()
+    for _ in range(300):  # one mutation: the error names the field that was mutated
+        d = copy.deepcopy(base)
+        key = _mutate(d, rng)
+        touched.add(key)
+        try:
+            sc = scenario_from_dict(d, "mutant.yaml", check_tasks=False)
+        except ScenarioError as e:
+            msg = str(e)
+            assert "\n" not in msg and msg.startswith("mutant.yaml: "), msg
+            assert re.search(rf"field '?{key}\b", msg), (key, msg)
+            outcomes["error"] += 1
+        else:
+            _assert_sane(sc)
+            assert scenario_from_dict(scenario_to_dict(sc), "mutant.yaml", check_tasks=False) == sc
+            outcomes["ok"] += 1
+    for _ in range(150):  # two to four mutations, task checks on
+        d = copy.deepcopy(base)
+        for _ in range(rng.integers(2, 5)):
+            _mutate(d, rng)
+        try:
+            sc = scenario_from_dict(d, "mutant.yaml")
+        except ScenarioError as e:
+            assert "\n" not in str(e) and str(e).startswith("mutant.yaml: "), str(e)
+            outcomes["error"] += 1
+        else:
+            _assert_sane(sc)
+            outcomes["ok"] += 1
+    assert touched == {*FIELDS, "szie"}
+    assert outcomes["ok"] >= 60 and outcomes["error"] >= 200, outcomes  # both outcomes well exercised
+
+
+# -- dict round trip ----------------------------------------------------------------------------
+@pytest.mark.parametrize("room", ROOMS)
+def test_scenario_to_dict_round_trips_through_yaml(room):
+    sc = load_scenario(room)
+    d = scenario_to_dict(sc)
+    back = scenario_from_dict(yaml.safe_load(yaml.safe_dump(d)), "generated")
+    for f in dataclasses.fields(Scenario):
+        if f.name != "path":
+            assert getattr(back, f.name) == getattr(sc, f.name), f.name
+    assert back.path == "generated" and sc.path.endswith(f"{room}.yaml")
+    assert scenario_from_dict(d).path == "<dict>"
+    assert len(d["tasks"]["trials"]) == 3 and d["tasks"]["seed"] == sc.task_seed
+
+
+def test_scenario_from_dict_checks_tasks_of_a_generated_room():
+    sc = Scenario("gen", np.float64(6.0), 4.0, (Box(1.0, 1.0, 0.6, 0.6, np.float32(0.0)),), (),
+                  trials=((Task(1.0, 3.0, 0.0, 5.0, 1.0), Task(1.0, 1.0, 0.5, 5.0, 2.0)),), task_seed=np.int64(7))
+    d = yaml.safe_load(yaml.safe_dump(scenario_to_dict(sc)))  # numpy scalars come out as plain floats / ints
+    assert d["size"] == [6.0, 4.0] and d["tasks"]["seed"] == 7 and d["walls"] == []
+    # the second task's start (1.0, 1.0) is the box's centre: 0.3 m inside it
+    msg = _error(d, "<generated>")
+    assert msg.startswith("<generated>: tasks.trials[0][1] start (1.00, 1.00) is -0.300 m from an obstacle"), msg
+    assert scenario_from_dict(d, check_tasks=False).trials[0][1] == Task(1.0, 1.0, 0.5, 5.0, 2.0)
+
+
+# -- room suites ------------------------------------------------------------------------------
+@pytest.fixture
+def suite_envs(tmp_path, monkeypatch):
+    """tiny.yaml, suites/long_horizon/{doors,maze}.yaml, suites/other/{doors,tiny}.yaml, suites/empty/."""
+    text = BASE.format(wall_top=3.0, bx=4.5)
+    (tmp_path / "tiny.yaml").write_text(text)
+    for rel in ("long_horizon/maze", "long_horizon/doors", "other/doors", "other/tiny"):
+        p = tmp_path / "suites" / f"{rel}.yaml"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text.replace("name: tiny", f"name: {rel.replace('/', '_')}"))
+    (tmp_path / "suites" / "empty").mkdir()
+    (tmp_path / "suites" / "other" / "notes.txt").write_text("not a room")
+    monkeypatch.setenv("FANAV_ENVS", str(tmp_path))
+    return tmp_path
+
+
+def test_suite_rooms_lists_a_suite_folder(suite_envs):
+    assert suite_rooms("long_horizon") == ["long_horizon/doors", "long_horizon/maze"]
+    assert suite_rooms("other") == ["other/doors", "other/tiny"]
+    assert suite_rooms("empty") == []
+    for bad in ("nope", "", "..", "long_horizon/maze"):
+        with pytest.raises(ScenarioError) as e:
+            suite_rooms(bad)
+        assert f"unknown suite {bad!r}; known suites: ['empty', 'long_horizon', 'other']" in _one_line(e)
+
+
+def test_scenario_names_find_suite_rooms(suite_envs):
+    suites = suite_envs / "suites"
+    assert resolve_file("long_horizon/maze", "scenario") == suites / "long_horizon" / "maze.yaml"
+    assert resolve_file("maze", "scenario") == suites / "long_horizon" / "maze.yaml"  # the only suite with a maze
+    assert resolve_file("other/doors", "scenario") == suites / "other" / "doors.yaml"
+    assert resolve_file("tiny", "scenario") == suite_envs / "tiny.yaml"  # envs/ itself wins over suites/other/
+    sc = load_scenario("long_horizon/maze")
+    assert sc.name == "long_horizon_maze" and sc.path == str(suites / "long_horizon" / "maze.yaml")
+    assert load_scenario("maze") == sc
+    with pytest.raises(ScenarioError) as e:
+        load_scenario("doors")
+    assert "scenario 'doors' is ambiguous: suites hold ['long_horizon/doors', 'other/doors']" in _one_line(e)
+    known = "known: ['tiny', 'long_horizon/doors', 'long_horizon/maze', 'other/doors', 'other/tiny']"
+    for bad in ("SEnv9", "long_horizon/SEnv9", "nosuite/maze", "long_horizon/", "long_horizon/maze/x", "notes"):
+        with pytest.raises(ScenarioError) as e:
+            load_scenario(bad)
+        assert f"unknown scenario {bad!r}; {known}" in _one_line(e)

@@ -17,6 +17,7 @@ checks.
 from __future__ import annotations
 
 import math
+import numbers
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +37,9 @@ __all__ = [
     "load_scenario",
     "load_robot",
     "resolve_file",
+    "scenario_from_dict",
+    "scenario_to_dict",
+    "suite_rooms",
 ]
 
 
@@ -51,19 +55,72 @@ def envs_dir() -> Path:
     return Path(__file__).resolve().parents[2] / "envs"
 
 
+def _suites_dir() -> Path:
+    return envs_dir() / "suites"
+
+
+def _suite_names() -> list[str]:
+    d = _suites_dir()
+    return sorted(p.name for p in d.iterdir() if p.is_dir()) if d.is_dir() else []
+
+
+def suite_rooms(suite: str) -> list[str]:
+    """Sorted ``"<suite>/<name>"`` names of the rooms in ``envs/suites/<suite>/*.yaml``.
+
+    Each name can be passed to :func:`load_scenario`.  An unknown suite is a
+    :class:`ScenarioError` listing the known ones.
+    """
+    known = _suite_names()
+    if suite not in known:
+        raise ScenarioError(f"unknown suite {suite!r}; known suites: {known} (folders under {_suites_dir()})")
+    return sorted(f"{suite}/{p.stem}" for p in (_suites_dir() / suite).glob("*.yaml"))
+
+
+def _all_suite_rooms() -> list[str]:
+    return [room for suite in _suite_names() for room in suite_rooms(suite)]
+
+
 def resolve_file(name_or_path: str | os.PathLike, kind: str) -> Path:
-    """Map ``"SEnv1"`` / ``"turtlebot"`` or a path to a file; ``kind`` is ``"scenario"`` or ``"robot"``."""
+    """Map ``"SEnv1"`` / ``"turtlebot"`` or a path to a file; ``kind`` is ``"scenario"`` or ``"robot"``.
+
+    A scenario name is looked up as ``envs/<name>.yaml``, then in the suites:
+    ``"<suite>/<name>"`` is ``envs/suites/<suite>/<name>.yaml``, and a bare ``"<name>"`` not in
+    ``envs/`` itself is the suite room of that name when exactly one suite holds it (two or more
+    is an error listing them).  A room directly in ``envs/`` wins over suite rooms of its name.
+    """
     p = Path(name_or_path)
     if p.suffix in (".yaml", ".yml", ".json"):
         if not p.is_file():
             raise ScenarioError(f"{kind} file {p} does not exist; pass an existing .yaml path or a name")
         return p
-    folder = envs_dir() if kind == "scenario" else envs_dir() / "robots"
+    if kind == "scenario":
+        return _resolve_scenario(str(name_or_path))
+    folder = envs_dir() / "robots"
     cand = folder / f"{p.name}.yaml"
     if not cand.is_file():
         known = sorted(q.stem for q in folder.glob("*.yaml"))
         raise ScenarioError(f"unknown {kind} {str(name_or_path)!r}; known: {known} (or pass a path to a .yaml file)")
     return cand
+
+
+def _resolve_scenario(name: str) -> Path:
+    folder = envs_dir()
+    suite, sep, stem = name.partition("/")
+    if sep:  # "<suite>/<name>"
+        cand = _suites_dir() / suite / f"{stem}.yaml"
+        if suite in _suite_names() and stem and "/" not in stem and cand.is_file():
+            return cand
+    else:
+        cand = folder / f"{name}.yaml"
+        if name and cand.is_file():
+            return cand
+        hits = [room for room in _all_suite_rooms() if room.partition("/")[2] == name]
+        if len(hits) == 1:
+            return _suites_dir() / f"{hits[0]}.yaml"
+        if len(hits) > 1:
+            raise ScenarioError(f"scenario {name!r} is ambiguous: suites hold {hits}; pass one of these names")
+    known = sorted(q.stem for q in folder.glob("*.yaml")) + _all_suite_rooms()
+    raise ScenarioError(f"unknown scenario {name!r}; known: {known} (or pass a path to a .yaml file)")
 
 
 @dataclass(frozen=True)
@@ -208,70 +265,222 @@ def _read(path: Path) -> dict:
     return data
 
 
-def _nums(path, fieldname, value, n):
+#: Top-level fields of a room file, in the order :func:`scenario_to_dict` writes them.
+_FIELDS = ("name", "description", "size", "wall_thickness", "obstacle_height", "walls", "boxes", "cylinders", "tasks")
+_TASK_FIELDS = ("seed", "trials", "validation")
+_FORMAT = "see envs/SEnv1.yaml for the format"
+
+
+def _short(value, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _num(v) -> float | None:
+    """``v`` as a float; ``None`` when it is not a real number (bools and strings are not numbers)."""
+    if isinstance(v, bool) or not isinstance(v, numbers.Real):
+        return None
     try:
-        vals = [float(v) for v in value]
-    except (TypeError, ValueError):
-        raise ScenarioError(f"{path}: field {fieldname} must be a list of {n} numbers, got {value!r}") from None
-    if len(vals) != n or not all(math.isfinite(v) for v in vals):
-        raise ScenarioError(f"{path}: field {fieldname} must be a list of {n} finite numbers, got {value!r}")
+        return float(v)
+    except (OverflowError, ValueError, TypeError):  # an integer too large for a float
+        return math.inf
+
+
+def _nums(path, fieldname, value, n, layout: str = ""):
+    """``value`` as a list of ``n`` finite floats, else a one-line :class:`ScenarioError`."""
+    layout = f" {layout}" if layout else ""
+    vals = [_num(v) for v in value] if isinstance(value, list | tuple) else None
+    if vals is None or len(vals) != n or any(v is None for v in vals):
+        raise ScenarioError(f"{path}: field {fieldname} must be a list of {n} numbers{layout}, got {_short(value)}")
+    if not all(math.isfinite(v) for v in vals):
+        raise ScenarioError(
+            f"{path}: field {fieldname} must be a list of {n} finite numbers{layout}, got {_short(value)}"
+        )
     return vals
 
 
+def _items(path, fieldname, value, item: str, fix: str = "") -> list:
+    """An optional list field (absent or null: empty), else a one-line :class:`ScenarioError`."""
+    if value is None:
+        return []
+    if not isinstance(value, list | tuple):
+        fix = fix or f"write one '- {item}' line per item under {fieldname}: (or omit the field)"
+        raise ScenarioError(f"{path}: field {fieldname} must be a list of {item} items, got {_short(value)}; {fix}")
+    return list(value)
+
+
+def _positive(path, fieldname, data, default: float) -> float:
+    value = data.get(fieldname, default)
+    v = _num(value)
+    if v is None or not math.isfinite(v) or v <= 0:
+        raise ScenarioError(
+            f"{path}: field {fieldname} must be a finite number > 0 (metres), got {_short(value)}; "
+            f"write e.g. {fieldname}: {default} (or omit the field for {default})"
+        )
+    return v
+
+
 def _task(path, fieldname, value) -> Task:
-    return Task(*_nums(path, fieldname, value, 5))
+    return Task(*_nums(path, fieldname, value, 5, "[start x, start y, start yaw, goal x, goal y]"))
 
 
-def load_scenario(name_or_path: str | os.PathLike = "SEnv1", *, check_tasks: bool = True,
-                  clearance: float = 0.2) -> Scenario:
-    """Load and check a room file.
+def _unknown(path, data: dict, known: tuple[str, ...], prefix: str = "") -> None:
+    for key in data:
+        if key not in known:
+            raise ScenarioError(
+                f"{path}: unknown field {prefix + str(key)!r}; known fields: {list(known)}; remove or rename it"
+            )
+
+
+def scenario_from_dict(data: dict, source: str = "<dict>", *, check_tasks: bool = True,
+                       clearance: float = 0.2) -> Scenario:
+    """Check a room's fields (a room file's parsed mapping) and build its :class:`Scenario`.
+
+    The one place where room files are validated: :func:`load_scenario` reads a file and calls
+    this with ``source`` = the file's path; procedurally generated rooms call it directly (see
+    :func:`scenario_to_dict` for the inverse).  Every malformed field is a one-line
+    :class:`ScenarioError` "``<source>: field X must be ..., got ...; <fix>``"; sizes are finite
+    and > 0 (room size, wall thickness, obstacle height, box sizes, cylinder radii), interior
+    walls have non-zero length, every number is finite.  ``source`` becomes ``Scenario.path``.
 
     ``check_tasks`` verifies every start lies in free space with at least ``clearance`` metres
     (the robot radius) to any obstacle and every goal lies inside the room away from obstacles.
     Reachability is checked by :func:`fanav_trl.sim.grid.check_reachable` where the planner's
     grid is built.
     """
-    path = resolve_file(name_or_path, "scenario")
-    d = _read(path)
+    path = source
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{path}: top level must be a mapping of fields, got {_short(data)}; {_FORMAT}")
+    _unknown(path, data, _FIELDS)
     for key in ("name", "size"):
-        if key not in d:
-            raise ScenarioError(f"{path}: missing field {key!r}; see envs/SEnv1.yaml for the format")
-    w, h = _nums(path, "size", d["size"], 2)
+        if key not in data:
+            raise ScenarioError(f"{path}: missing field {key!r}; {_FORMAT}")
+    name = data["name"]
+    if not isinstance(name, str) or not name.strip():
+        raise ScenarioError(
+            f"{path}: field name must be a non-empty string, got {_short(name)}; write e.g. name: SEnv1"
+        )
+    description = data.get("description")
+    if description is None:
+        description = ""
+    if not isinstance(description, str):
+        raise ScenarioError(f"{path}: field description must be a string, got {_short(description)}; quote it")
+    w, h = _nums(path, "size", data["size"], 2, "[W, H]")
     if w <= 0 or h <= 0:
-        raise ScenarioError(f"{path}: field size must be positive metres, got {d['size']!r}")
-    boxes = tuple(Box(*_nums(path, f"boxes[{i}]", b, 5)) for i, b in enumerate(d.get("boxes") or []))
-    for i, b in enumerate(boxes):
-        if b.sx <= 0 or b.sy <= 0:
-            raise ScenarioError(f"{path}: boxes[{i}] has a non-positive size; sizes are full widths in metres")
-    cyls = tuple(Cylinder(*_nums(path, f"cylinders[{i}]", c, 3)) for i, c in enumerate(d.get("cylinders") or []))
-    for i, c in enumerate(cyls):
-        if c.r <= 0:
-            raise ScenarioError(f"{path}: cylinders[{i}] has a non-positive radius")
-    walls = tuple(tuple(_nums(path, f"walls[{i}]", s, 4)) for i, s in enumerate(d.get("walls") or []))
-    tasks = d.get("tasks") or {}
-    trials = tuple(
-        tuple(_task(path, f"tasks.trials[{j}][{k}]", t) for k, t in enumerate(trial))
-        for j, trial in enumerate(tasks.get("trials") or [])
-    )
-    validation = tuple(_task(path, f"tasks.validation[{k}]", t) for k, t in enumerate(tasks.get("validation") or []))
+        raise ScenarioError(f"{path}: field size must be positive metres [W, H], got {_short(data['size'])}")
+    wall_thickness = _positive(path, "wall_thickness", data, 0.1)
+    obstacle_height = _positive(path, "obstacle_height", data, 1.0)
+
+    walls = []
+    for i, s in enumerate(_items(path, "walls", data.get("walls"), "[x0, y0, x1, y1]")):
+        x0, y0, x1, y1 = _nums(path, f"walls[{i}]", s, 4, "[x0, y0, x1, y1]")
+        length = math.hypot(x1 - x0, y1 - y0)
+        if not 0 < length < math.inf:
+            raise ScenarioError(
+                f"{path}: field walls[{i}] must have a non-zero finite length, got {_short(s)}; "
+                f"give two distinct end points or delete the wall"
+            )
+        walls.append((x0, y0, x1, y1))
+    boxes = []
+    for i, b in enumerate(_items(path, "boxes", data.get("boxes"), "[x, y, sx, sy, yaw]")):
+        box = Box(*_nums(path, f"boxes[{i}]", b, 5, "[x, y, sx, sy, yaw]"))
+        if box.sx <= 0 or box.sy <= 0:
+            raise ScenarioError(
+                f"{path}: field boxes[{i}] must have sizes sx, sy > 0, got {_short(b)}; "
+                f"sizes are full widths in metres"
+            )
+        boxes.append(box)
+    cyls = []
+    for i, c in enumerate(_items(path, "cylinders", data.get("cylinders"), "[x, y, r]")):
+        cyl = Cylinder(*_nums(path, f"cylinders[{i}]", c, 3, "[x, y, r]"))
+        if cyl.r <= 0:
+            raise ScenarioError(f"{path}: field cylinders[{i}] must have a radius r > 0 (metres), got {_short(c)}")
+        cyls.append(cyl)
+
+    tasks = data.get("tasks")
+    if tasks is None:
+        tasks = {}
+    if not isinstance(tasks, dict):
+        raise ScenarioError(
+            f"{path}: field tasks must be a mapping with seed, trials and validation, got {_short(tasks)}; "
+            f"regenerate it with recipes/make_tasks.py or omit it"
+        )
+    _unknown(path, tasks, _TASK_FIELDS, "tasks.")
+    seed = tasks.get("seed")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, numbers.Integral)):
+        raise ScenarioError(
+            f"{path}: field tasks.seed must be an integer or null, got {_short(seed)}; "
+            f"it is the seed recipes/make_tasks.py drew the tasks with"
+        )
+    regen = "regenerate the tasks with recipes/make_tasks.py"
+    task_layout = "[start x, start y, start yaw, goal x, goal y]"
+    trials = []
+    raw_trials = _items(path, "tasks.trials", tasks.get("trials"), "trial",
+                        f"each trial is a list of {task_layout} tasks; {regen}")
+    for j, trial in enumerate(raw_trials):
+        if not isinstance(trial, list | tuple):
+            raise ScenarioError(
+                f"{path}: field tasks.trials[{j}] must be a list of tasks {task_layout}, got {_short(trial)}; {regen}"
+            )
+        trials.append(tuple(_task(path, f"tasks.trials[{j}][{k}]", t) for k, t in enumerate(trial)))
+    raw_validation = _items(path, "tasks.validation", tasks.get("validation"), "task",
+                            f"each task is {task_layout}; {regen}")
+    validation = tuple(_task(path, f"tasks.validation[{k}]", t) for k, t in enumerate(raw_validation))
     sc = Scenario(
-        name=str(d["name"]),
+        name=name,
         width=w,
         height=h,
-        boxes=boxes,
-        cylinders=cyls,
-        walls=walls,
-        wall_thickness=float(d.get("wall_thickness", 0.1)),
-        obstacle_height=float(d.get("obstacle_height", 1.0)),
-        trials=trials,
+        boxes=tuple(boxes),
+        cylinders=tuple(cyls),
+        walls=tuple(walls),
+        wall_thickness=wall_thickness,
+        obstacle_height=obstacle_height,
+        trials=tuple(trials),
         validation=validation,
-        description=str(d.get("description", "")),
+        description=description,
         path=str(path),
-        task_seed=tasks.get("seed"),
+        task_seed=None if seed is None else int(seed),
     )
     if check_tasks:
         _check_tasks(sc, clearance)
     return sc
+
+
+def scenario_to_dict(sc: Scenario) -> dict:
+    """The room file mapping of ``sc`` (plain lists, floats and strings: ``yaml.safe_dump`` writes it).
+
+    Inverse of :func:`scenario_from_dict`: ``scenario_from_dict(scenario_to_dict(sc))`` equals
+    ``sc`` field for field except ``path`` (which is the ``source`` passed there).
+    """
+    def floats(values) -> list[float]:
+        return [float(v) for v in values]
+
+    return {
+        "name": sc.name,
+        "description": sc.description,
+        "size": floats((sc.width, sc.height)),
+        "wall_thickness": float(sc.wall_thickness),
+        "obstacle_height": float(sc.obstacle_height),
+        "walls": [floats(wall) for wall in sc.walls],
+        "boxes": [floats((b.x, b.y, b.sx, b.sy, b.yaw)) for b in sc.boxes],
+        "cylinders": [floats((c.x, c.y, c.r)) for c in sc.cylinders],
+        "tasks": {
+            "seed": None if sc.task_seed is None else int(sc.task_seed),
+            "trials": [[floats(t.as_list()) for t in trial] for trial in sc.trials],
+            "validation": [floats(t.as_list()) for t in sc.validation],
+        },
+    }
+
+
+def load_scenario(name_or_path: str | os.PathLike = "SEnv1", *, check_tasks: bool = True,
+                  clearance: float = 0.2) -> Scenario:
+    """Load and check a room file (a name as in :func:`resolve_file`, or a path).
+
+    The fields are checked by :func:`scenario_from_dict` (``check_tasks`` and ``clearance`` are
+    passed on); errors name the file.
+    """
+    path = resolve_file(name_or_path, "scenario")
+    return scenario_from_dict(_read(path), str(path), check_tasks=check_tasks, clearance=clearance)
 
 
 def _check_tasks(sc: Scenario, clearance: float) -> None:
@@ -283,8 +492,9 @@ def _check_tasks(sc: Scenario, clearance: float) -> None:
         for what, cols in (("start", (0, 1)), ("goal", (3, 4))):
             pts = arr[:, list(cols)]
             inside = (pts[:, 0] > 0) & (pts[:, 0] < sc.width) & (pts[:, 1] > 0) & (pts[:, 1] < sc.height)
-            sd = sc.signed_distance(pts)
-            bad = np.flatnonzero(~inside | (sd < clearance))
+            with np.errstate(over="ignore", invalid="ignore"):  # absurd but finite coordinates
+                sd = sc.signed_distance(pts)
+            bad = np.flatnonzero(~inside | ~(sd >= clearance))  # NaN distance: not clear
             if bad.size:
                 k = int(bad[0])
                 raise ScenarioError(
