@@ -32,7 +32,7 @@ from fanav_trl.sim.grid import Grid, check_reachable
 from fanav_trl.sim.scenario import Task, load_robot, load_scenario, resolve_file
 
 ROOMS = ("SEnv1", "SEnv2", "SEnv3")
-SEEDS = {"SEnv1": 101, "SEnv2": 202, "SEnv3": 303}
+SEEDS = {"SEnv1": 101, "SEnv2": 212, "SEnv3": 313}  # SEnv2 202 / SEnv3 303: the rooms now in suites/long_horizon
 MIN_DISTANCE = {"SEnv1": 3.0, "SEnv2": 2.5, "SEnv3": 3.0}  # m
 EXTRA_CLEARANCE = 0.1  # m over the robot radius, for starts and goals
 MAX_PATH_FRACTION = 0.75
