@@ -129,19 +129,24 @@ def test_shipped_room_task_sets(room):
 
 def test_rooms_match_their_descriptions():
     g1, g2, g3 = (Grid.from_scenario(load_scenario(r), 0.2) for r in ROOMS)
-    sc2, sc3 = load_scenario("SEnv2"), load_scenario("SEnv3")
-    # SEnv2: few obstacles but long detours: the mean path/straight ratio of its tasks is the largest
+    sc1, sc2 = load_scenario("SEnv1"), load_scenario("SEnv2")
+
     def detour(sc, g):
         ts = sc.trials[0]
         return np.mean([float(g.sample(g.cost_to_go([t.gx, t.gy]), [t.sx, t.sy])) / t.distance for t in ts])
-    sc1 = load_scenario("SEnv1")
+
+    # SEnv2: fewer obstacles than SEnv1 but the longest detours of the three (one partial partition)
     assert len(sc2.boxes) + len(sc2.cylinders) < len(sc1.boxes) + len(sc1.cylinders)
-    assert detour(sc2, g2) > detour(sc1, g1)
-    # SEnv3: the densest (least free space) and it has a passage of ~0.6 m (its 0.65 m doorway,
-    # 0.6 m between the west desks and the wall) that the robot can still use
+    assert len(sc2.walls) == 1
+    assert detour(sc2, g2) > max(detour(sc1, g1), detour(load_scenario("SEnv3"), g3))
+    # SEnv3: the densest (least free space), no walls
     assert g3.free.mean() < min(g1.free.mean(), g2.free.mean())
-    assert sc3.signed_distance(np.array([[0.3, 1.3]]))[0] == pytest.approx(0.3)  # 0.6 m gap, centred
-    assert g3.free_at(np.array([[0.3, 1.3], [5.0, 3.375]])).all()
+    assert load_scenario("SEnv3").walls == ()
+    # the long-horizon suite keeps the former rooms: SEnv3_doors' 0.65 m doorway and 0.6 m gap are usable
+    doors = load_scenario("long_horizon/SEnv3_doors")
+    assert doors.signed_distance(np.array([[0.3, 1.3]]))[0] == pytest.approx(0.3)  # 0.6 m gap, centred
+    assert Grid.from_scenario(doors, 0.2).free_at(np.array([[0.3, 1.3], [5.0, 3.375]])).all()
+    assert len(load_scenario("SEnv2_maze").walls) == 2  # the S of two long partitions
 
 
 def test_room_figure_with_all_outcome_markers(tmp_path):
