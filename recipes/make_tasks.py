@@ -3,74 +3,36 @@
 Run: ``.venv/bin/python recipes/make_tasks.py [SEnv1 SEnv2 SEnv3] [--seed S] [--check]``
 
 Each room gets 3 evaluation trials of 50 tasks and a validation set of 100 tasks, disjoint from
-the trials.  A task (start x, y [m], start heading [rad], goal x, y [m]) is accepted when
-
-- start and goal lie in free space with clearance >= robot radius + ``EXTRA_CLEARANCE`` (0.1 m),
-- the goal is reachable from the start over the planner's grid (same free component),
-- the straight start-goal distance is >= ``MIN_DISTANCE`` (3 m; 2.5 m in SEnv2),
-- the planner's shortest path (pure length, no clearance penalty) is at most ``MAX_PATH_FRACTION``
-  (0.75) of the distance the robot can drive in its step limit (v_max * max_steps * dt),
-  so every task can be solved in time;
-
-headings are uniform in (-pi, pi].  Tasks are *not* filtered by whether the expert solves them
-(that would bias the evaluation); with ``--check`` the clean expert is rolled out on every task
-(pure-numpy kinematics, see :func:`fanav_trl.sim.expert.rollout_kinematic`) and the rates are
-printed.  Only the ``tasks:`` section of each file is rewritten; the geometry text is untouched.
+the trials, drawn by :func:`fanav_trl.sim.tasks.sample_tasks` (its docstring has the acceptance
+rule; minimum start-goal distance ``MIN_DISTANCE``: 3 m, 2.5 m in the 8 x 8 m SEnv2).  With
+``--check`` the clean expert is rolled out on every task (pure-numpy kinematics, see
+:func:`fanav_trl.sim.expert.rollout_kinematic`) and the rates are printed.  Only the ``tasks:``
+section of each file is rewritten; the geometry text is untouched.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import re
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from fanav_trl.sim.grid import Grid, check_reachable
+from fanav_trl.sim.grid import check_reachable
 from fanav_trl.sim.scenario import Task, load_robot, load_scenario, resolve_file
+from fanav_trl.sim.tasks import EXTRA_CLEARANCE
+from fanav_trl.sim.tasks import sample_tasks as draw_tasks
 
 ROOMS = ("SEnv1", "SEnv2", "SEnv3")
 SEEDS = {"SEnv1": 101, "SEnv2": 212, "SEnv3": 313}  # SEnv2 202 / SEnv3 303: the rooms now in suites/long_horizon
 MIN_DISTANCE = {"SEnv1": 3.0, "SEnv2": 2.5, "SEnv3": 3.0}  # m
-EXTRA_CLEARANCE = 0.1  # m over the robot radius, for starts and goals
-MAX_PATH_FRACTION = 0.75
 N_TRIALS, N_PER_TRIAL, N_VALIDATION = 3, 50, 100
 
 
 def sample_tasks(name: str, seed: int, n: int, robot="turtlebot") -> list[Task]:
-    sc = load_scenario(name, check_tasks=False)
-    rp = load_robot(robot)
-    rng = np.random.default_rng(seed)
-    grid = Grid.from_scenario(sc, rp.radius, clearance_weight=0.0)  # pure path lengths (m)
-    min_clear = rp.radius + EXTRA_CLEARANCE + 0.002  # a little over, so 3-decimal rounding keeps it
-    max_path = MAX_PATH_FRACTION * rp.v_max * rp.max_steps * rp.dt
-    tasks: list[Task] = []
-    seen: set[tuple[float, ...]] = set()
-    tries = 0
-    while len(tasks) < n:
-        tries += 1
-        if tries > 2000 * n:
-            raise RuntimeError(f"{name}: could not place {n} tasks in {tries} draws; the room is too full")
-        s = rng.uniform([0.0, 0.0], [sc.width, sc.height])
-        g = rng.uniform([0.0, 0.0], [sc.width, sc.height])
-        yaw = math.pi - rng.uniform(0.0, 2 * math.pi)  # in (-pi, pi]
-        if np.hypot(*(g - s)) < MIN_DISTANCE[name] + 0.002:
-            continue
-        if sc.signed_distance(np.stack([s, g])).min() < min_clear:
-            continue
-        if not grid.reachable(s[None], g)[0]:
-            continue
-        path_len = float(grid.sample(grid.cost_to_go(g), s))
-        if not path_len <= max_path:
-            continue
-        t = Task(*[round(float(v), 3) for v in (s[0], s[1], yaw, g[0], g[1])])
-        if tuple(t.as_list()) in seen:
-            continue
-        seen.add(tuple(t.as_list()))
-        tasks.append(t)
-    return tasks
+    return draw_tasks(load_scenario(name, check_tasks=False), load_robot(robot), seed, n,
+                      min_distance=MIN_DISTANCE[name])
 
 
 def _fmt(t: Task) -> str:
