@@ -46,7 +46,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from fanav_trl.sim.scenario import ScenarioError, load_robot, load_scenario
+from fanav_trl.sim.scenario import Scenario, ScenarioError, load_robot, load_scenario
 
 __all__ = [
     "Evaluator",
@@ -132,7 +132,8 @@ class Evaluator:
     """Evaluate a policy on fixed task sets of one or more rooms.
 
     Args:
-        scenarios: room names or files; each must hold ``trials`` evaluation trials of at least
+        scenarios: room names, files or :class:`Scenario` objects (procedural rooms); each must hold
+            ``trials`` evaluation trials of at least
             ``tasks`` tasks (or a validation set of ``trials * tasks`` tasks when
             ``split="validation"``).
         trials: number of evaluation trials per room (the paper: 3).
@@ -169,7 +170,7 @@ class Evaluator:
         if trials < 1 or tasks < 1:
             raise ValueError(f"trials and tasks must be >= 1, got trials={trials}, tasks={tasks}")
         self.robot = load_robot(robot)
-        self.scenarios = [load_scenario(s) for s in scenarios]
+        self.scenarios = [s if isinstance(s, Scenario) else load_scenario(s) for s in scenarios]
         self.trials, self.tasks, self.split = trials, tasks, split
         self.max_steps = int(max_steps or self.robot.max_steps)
         self.keep_trajectories = keep_trajectories

@@ -1,0 +1,195 @@
+"""Generalization curves: success and collision rate against obstacle density, on rooms no policy saw.
+
+Usage::
+
+    python recipes/generalize.py BC=runs/cmp/bc IQL-CA=runs/cmp/iql_ca          # label=run folder
+    python recipes/generalize.py results/demonstrator/demonstrator.pt rooms=3 tasks=10 long_horizon=0
+
+Every positional argument is a policy: ``label=path`` or a path (labelled by its file or folder
+name); a path is an actor ``.pt`` or a run folder (``actor.pt`` and/or ``seed_*/actor.pt``, one
+policy per seed, as :func:`fanav_trl.evaluate.find_checkpoints` reads it).  Settings (``key=value``):
+
+- ``densities=0.04,0.08,0.12`` obstacle shares of the floor; ``rooms=10`` procedural rooms per
+  density; ``tasks=30`` tasks per room; ``gap=0.75`` narrowest gap (m); ``size=10`` room side (m);
+  ``suite_seed=0`` (room ``k`` of a density has seed ``suite_seed * 1000 + k``), all built by
+  :func:`fanav_trl.sim.procgen.generate_suite`; the same settings give the same rooms on every machine;
+- ``long_horizon=1`` also runs the long-horizon suite (``envs/suites/long_horizon``: the former SEnv2
+  maze and SEnv3 doorway rooms, 3 x 50 evaluation tasks) and reports it in its own table;
+- ``lh_tasks=50`` tasks per trial there; ``max_steps=`` episode limit (default: the robot's 200);
+- ``out=results/generalize`` output folder.
+
+Outputs: ``curve.csv`` (label, density, SR / CR / TR with 95% bootstrap intervals), ``curve.png``
+(SR and CR against density, one line per label), ``long_horizon.md`` / ``.csv``, ``rooms.json`` (each
+room's seed and measured obstacle share), ``config.json`` and ``command.txt``.  An interval
+resamples the policy's seeds, then the tasks within each room (rooms are the strata, as trials are
+in :func:`fanav_trl.stats.rate_interval`).  These rooms are never used for any choice (no
+checkpoint, no setting is selected on them): they are evaluation-only, like the fixed trials.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fanav_trl.evaluate import Evaluator, find_checkpoints, load_policy
+from fanav_trl.sim.procgen import RoomSpec, generate_suite
+from fanav_trl.sim.roomstats import RoomGeometry
+from fanav_trl.sim.scenario import suite_rooms
+from fanav_trl.stats import rate_interval
+
+METRICS = (("SR", "success"), ("CR", "collision"), ("TR", "timeout"))
+
+
+@dataclass
+class GeneralizeConfig:
+    densities: tuple[float, ...] = (0.04, 0.08, 0.12)
+    rooms: int = 10
+    tasks: int = 30
+    gap: float = 0.75
+    size: float = 10.0
+    suite_seed: int = 0
+    long_horizon: bool = True
+    lh_tasks: int = 50
+    max_steps: int = 0  # 0: the robot profile's
+    out: str = "results/generalize"
+
+
+def parse(argv: list[str]) -> tuple[GeneralizeConfig, dict[str, list[Path]]]:
+    cfg, policies = GeneralizeConfig(), {}
+    fields = asdict(cfg)
+    for arg in argv:
+        key, sep, val = arg.partition("=")
+        if sep and key in fields:
+            cur = fields[key]
+            try:
+                if isinstance(cur, bool):
+                    if val.lower() not in ("0", "1", "true", "false"):
+                        raise ValueError(val)
+                    v = val.lower() in ("1", "true")
+                elif isinstance(cur, tuple):
+                    v = tuple(float(x) for x in val.split(",") if x)
+                else:
+                    v = type(cur)(val)
+            except ValueError:
+                raise SystemExit(f"{key}={val!r} is not a valid {type(cur).__name__}; e.g. {key}={cur}") from None
+            setattr(cfg, key, v)
+            continue
+        label, path = (key, val) if sep else (Path(arg).stem if arg.endswith(".pt") else Path(arg).name, arg)
+        if label in policies:
+            raise SystemExit(f"two policies are labelled {label!r}; name them label=path")
+        try:
+            policies[label] = find_checkpoints(path)
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(str(e)) from None
+    if not policies:
+        raise SystemExit("name at least one policy: label=<run folder or actor.pt> (see the docstring)")
+    if cfg.rooms < 1 or cfg.tasks < 1 or not cfg.densities:
+        raise SystemExit("rooms and tasks must be >= 1 and densities non-empty, e.g. densities=0.04,0.08,0.12")
+    return cfg, policies
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    cfg, policies = parse(argv)
+    torch.set_num_threads(1)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    spec = RoomSpec(width=cfg.size, height=cfg.size, gap=cfg.gap, n_tasks=cfg.tasks)
+    t0 = time.time()
+    suite = generate_suite(cfg.densities, cfg.rooms, spec=spec, seed=cfg.suite_seed)
+    rooms_info = [{"density": d, "name": sc.name, "obstacle_share": float((RoomGeometry(sc).sdf < 0).mean())}
+                  for d, scs in suite.items() for sc in scs]
+    print(f"built {sum(len(v) for v in suite.values())} procedural rooms in {time.time() - t0:.1f} s", flush=True)
+    steps = cfg.max_steps or None
+    lh = suite_rooms("long_horizon") if cfg.long_horizon else []
+    curve_rows, lh_rows, wall = [], [], {}
+    for label, paths in policies.items():
+        t1 = time.time()
+        per_density = {d: [] for d in suite}  # d -> per seed [rooms, tasks] outcome dicts
+        lh_eps = {r: [] for r in lh}
+        for p in paths:
+            actor = load_policy(p)
+            for d, scs in suite.items():
+                res = Evaluator(scenarios=scs, trials=1, tasks=cfg.tasks, max_steps=steps,
+                                keep_trajectories=False)(actor)
+                per_density[d].append({m: np.stack([res.episodes[sc.name][m].numpy()[0] for sc in scs])
+                                       for _, m in METRICS})
+            if lh:
+                res = Evaluator(scenarios=lh, trials=3, tasks=cfg.lh_tasks, max_steps=steps,
+                                keep_trajectories=False)(actor)
+                for r, sc in zip(lh, res.episodes):
+                    lh_eps[r].append({m: res.episodes[sc][m].numpy() for _, m in METRICS})
+        for d, seeds in per_density.items():
+            row = {"label": label, "density": d, "seeds": len(seeds)}
+            for short, m in METRICS:
+                mean, lo, hi = rate_interval(np.stack([s[m] for s in seeds]))
+                row.update({short: mean, f"{short}_lo": lo, f"{short}_hi": hi})
+            curve_rows.append(row)
+            print(f"{label} density {d:.2f}: SR {row['SR']:.1f} [{row['SR_lo']:.1f}, {row['SR_hi']:.1f}]  "
+                  f"CR {row['CR']:.1f} [{row['CR_lo']:.1f}, {row['CR_hi']:.1f}]", flush=True)
+        for r, seeds in lh_eps.items():
+            row = {"label": label, "room": r.split("/")[-1], "seeds": len(seeds)}
+            for short, m in METRICS:
+                mean, lo, hi = rate_interval(np.stack([s[m] for s in seeds]))
+                row.update({short: mean, f"{short}_lo": lo, f"{short}_hi": hi})
+            lh_rows.append(row)
+        wall[label] = time.time() - t1
+    _write_csv(out / "curve.csv", curve_rows)
+    _plot(out / "curve.png", curve_rows, cfg)
+    if lh_rows:
+        _write_csv(out / "long_horizon.csv", lh_rows)
+        lines = ["| policy | room | SR | CR | TR |", "|---|---|---|---|---|"]
+        lines += [f"| {r['label']} | {r['room']} | " + " | ".join(
+            f"{r[k]:.1f} [{r[k + '_lo']:.1f}, {r[k + '_hi']:.1f}]" for k in ("SR", "CR", "TR")) + " |"
+            for r in lh_rows]
+        (out / "long_horizon.md").write_text("Long-horizon suite (95% bootstrap intervals over seeds and tasks)\n\n"
+                                            + "\n".join(lines) + "\n")
+    (out / "rooms.json").write_text(json.dumps(rooms_info, indent=1))
+    (out / "config.json").write_text(json.dumps({**asdict(cfg), "policies": {k: [str(p) for p in v]
+                                                                             for k, v in policies.items()},
+                                                 "wall_s": wall}, indent=1))
+    (out / "command.txt").write_text("python recipes/generalize.py " + " ".join(argv) + "\n")
+    return 0
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _plot(path: Path, rows: list[dict], cfg: GeneralizeConfig) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, key in zip(axes, ("SR", "CR")):
+        for label in dict.fromkeys(r["label"] for r in rows):
+            rs = [r for r in rows if r["label"] == label]
+            x = np.array([r["density"] for r in rs])
+            y = np.array([r[key] for r in rs])
+            err = np.array([[r[key] - r[f"{key}_lo"] for r in rs], [r[f"{key}_hi"] - r[key] for r in rs]])
+            ax.errorbar(100 * x, y, yerr=err, marker="o", capsize=3, label=label)
+        ax.set_xlabel("obstacle share of the floor (%)")
+        ax.set_ylabel(f"{key} (%)")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"procedural rooms: {cfg.rooms} per density x {cfg.tasks} tasks, gap {cfg.gap} m (95% intervals)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
