@@ -36,20 +36,13 @@ OUTCOME_STYLE = {
 _ALIASES = {"crash": "collision", "collided": "collision", "succeeded": "success", "truncated": "timeout"}
 
 
-def _box_corners(x, y, sx, sy, yaw):
-    c, s = math.cos(yaw), math.sin(yaw)
-    loc = np.array([[-sx, -sy], [sx, -sy], [sx, sy], [-sx, sy]]) / 2
-    rot = np.array([[c, -s], [s, c]])
-    return loc @ rot.T + np.array([x, y])
-
-
 def draw_room(ax, scenario: Scenario, *, show_tasks: bool = False, title: str | None = None):
     """Draw the room's perimeter, interior walls, boxes and cylinders on ``ax`` (equal aspect)."""
     t = scenario.wall_thickness
     n_perimeter = 4
     for i, b in enumerate(scenario.all_boxes()):
         wall = i < n_perimeter + len(scenario.walls)
-        ax.add_patch(Polygon(_box_corners(b.x, b.y, b.sx, b.sy, b.yaw), closed=True,
+        ax.add_patch(Polygon(b.corners(), closed=True,
                              facecolor=WALL_COLOR if wall else OBSTACLE_COLOR, edgecolor="none", zorder=2))
     for c in scenario.cylinders:
         ax.add_patch(Circle((c.x, c.y), c.r, facecolor=OBSTACLE_COLOR, edgecolor="none", zorder=2))

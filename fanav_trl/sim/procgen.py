@@ -28,7 +28,15 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from fanav_trl.sim.scenario import RobotProfile, Scenario, ScenarioError, load_robot, scenario_from_dict
+from fanav_trl.sim.scenario import (
+    Box,
+    Cylinder,
+    RobotProfile,
+    Scenario,
+    ScenarioError,
+    load_robot,
+    scenario_from_dict,
+)
 from fanav_trl.sim.tasks import sample_tasks
 
 __all__ = ["RoomSpec", "generate_room", "generate_suite"]
@@ -72,40 +80,16 @@ class RoomSpec:
             raise ScenarioError(f"min_distance must be >= 0 m, got {self.min_distance!r}")
 
 
-def _outline(kind: str, p: tuple, spacing: float = 0.02) -> np.ndarray:
-    """Points every ``spacing`` m on a primitive's outline (box ``x, y, sx, sy, yaw`` / cylinder ``x, y, r``)."""
+def _area(kind: str, shape, length: float, spec: RoomSpec) -> float:
     if kind == "cylinder":
-        x, y, r = p
-        t = np.linspace(0.0, 2 * math.pi, max(12, int(2 * math.pi * r / spacing)), endpoint=False)
-        return np.stack([x + r * np.cos(t), y + r * np.sin(t)], axis=1)
-    x, y, sx, sy, yaw = p
-    c, s = math.cos(yaw), math.sin(yaw)
-    corners = np.array([[-sx, -sy], [sx, -sy], [sx, sy], [-sx, sy]]) / 2 @ np.array([[c, s], [-s, c]]) + [x, y]
-    pts = [a + np.linspace(0.0, 1.0, max(2, int(np.hypot(*(b - a)) / spacing) + 1))[:, None] * (b - a)
-           for a, b in zip(corners, np.roll(corners, -1, axis=0))]
-    return np.concatenate(pts)
-
-
-def _sdf(kind: str, p: tuple, xy: np.ndarray) -> np.ndarray:
-    if kind == "cylinder":
-        return np.hypot(xy[:, 0] - p[0], xy[:, 1] - p[1]) - p[2]
-    x, y, sx, sy, yaw = p
-    c, s = math.cos(yaw), math.sin(yaw)
-    dx, dy = xy[:, 0] - x, xy[:, 1] - y
-    qx, qy = np.abs(c * dx + s * dy) - sx / 2, np.abs(-s * dx + c * dy) - sy / 2
-    return np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0)) + np.minimum(np.maximum(qx, qy), 0.0)
-
-
-def _area(kind: str, p: tuple, spec: RoomSpec) -> float:
-    if kind == "cylinder":
-        return math.pi * p[2] ** 2
-    if kind == "partition":  # only the part on the floor: the wall's length plus half a thickness at its tip
-        return p[5] * spec.wall_thickness
-    return p[2] * p[3]
+        return math.pi * shape.r ** 2
+    if kind == "partition":  # only the part on the floor
+        return length * spec.wall_thickness
+    return shape.sx * shape.sy
 
 
 def _propose(rng: np.random.Generator, kind: str, spec: RoomSpec):
-    """A random candidate: (kind, params, outline points, distance rule)."""
+    """A random candidate ``(kind, file params, shape as a Box or Cylinder, partition length)``."""
     w, h, t = spec.width, spec.height, spec.wall_thickness
     if kind == "box":
         long_, short = rng.uniform(*_BOX_SIDES[0]), rng.uniform(*_BOX_SIDES[1])
@@ -116,13 +100,13 @@ def _propose(rng: np.random.Generator, kind: str, spec: RoomSpec):
             x = sx / 2 if x - sx / 2 < spec.gap else (w - sx / 2 if w - x - sx / 2 < spec.gap else x)
             y = sy / 2 if y - sy / 2 < spec.gap else (h - sy / 2 if h - y - sy / 2 < spec.gap else y)
         p = tuple(round(float(v), 3) for v in (x, y, sx, sy, yaw))
-        return "box", p, p
+        return "box", p, Box(*p), 0.0
     if kind == "cylinder":
         x, y, r = rng.uniform(0, w), rng.uniform(0, h), rng.uniform(*_CYL_RADIUS)
         x = r if x - r < spec.gap else (w - r if w - x - r < spec.gap else x)
         y = r if y - r < spec.gap else (h - r if h - y - r < spec.gap else y)
         p = tuple(round(float(v), 3) for v in (x, y, r))
-        return "cylinder", p, p
+        return "cylinder", p, Cylinder(*p), 0.0
     side = int(rng.integers(4))  # 0 south, 1 north, 2 west, 3 east: the wall it grows from
     span = h if side < 2 else w  # the distance it grows across
     along = w if side < 2 else h
@@ -139,8 +123,8 @@ def _propose(rng: np.random.Generator, kind: str, spec: RoomSpec):
     else:
         seg = (w, pos, w - length, pos)
     x0, y0, x1, y1 = seg
-    box = ((x0 + x1) / 2, (y0 + y1) / 2, (length + t) if side >= 2 else t, t if side >= 2 else (length + t), 0.0)
-    return "partition", seg, box + (length,)
+    box = Box((x0 + x1) / 2, (y0 + y1) / 2, (length + t) if side >= 2 else t, t if side >= 2 else (length + t))
+    return "partition", seg, box, length
 
 
 def generate_room(spec: RoomSpec | None = None, seed: int = 0, *, robot: str | RobotProfile = "turtlebot",
@@ -156,7 +140,7 @@ def generate_room(spec: RoomSpec | None = None, seed: int = 0, *, robot: str | R
     floor = w * h
     kinds = np.array(["box", "cylinder", "partition"])
     weights = np.asarray(spec.mix, float) / sum(spec.mix)
-    placed: list[tuple[str, tuple, tuple]] = []  # (kind, file params, geometry params as box/cylinder)
+    placed: list[tuple[str, tuple, Box | Cylinder]] = []  # (kind, file params, shape)
     outline = np.zeros((0, 2))
     # distance from 5 cm cell centres to the placed obstacles: a quick test before the exact one
     res = 0.05
@@ -171,19 +155,14 @@ def generate_room(spec: RoomSpec | None = None, seed: int = 0, *, robot: str | R
         cand = _propose(rng, str(rng.choice(kinds, p=weights)), spec)
         if cand is None:
             continue
-        kind, params, geom = cand
-        gkind = "cylinder" if kind == "cylinder" else "box"
-        gparams = geom[:5] if kind == "partition" else geom
-        pts = _outline(gkind, gparams)
+        kind, params, shape, length = cand
+        pts = shape.outline()
         if kind == "partition":
-            # its root lies in the wall; the rest keeps `gap` from the other walls
-            inner = pts[(pts[:, 0] > 1e-6) & (pts[:, 0] < w - 1e-6) & (pts[:, 1] > 1e-6) & (pts[:, 1] < h - 1e-6)]
-            x0, y0, x1, y1 = params
-            tip = np.array([x1, y1])
-            to_walls = min(tip[0], w - tip[0], tip[1], h - tip[1]) if (x0, y0) != (x1, y1) else 0.0
-            if to_walls < gap:
+            # its root lies in the wall; its tip keeps `gap` from the other walls
+            check_pts = pts[(pts[:, 0] > 1e-6) & (pts[:, 0] < w - 1e-6) & (pts[:, 1] > 1e-6) & (pts[:, 1] < h - 1e-6)]
+            x1, y1 = params[2], params[3]
+            if min(x1, w - x1, y1, h - y1) < gap:
                 continue
-            check_pts = inner
         else:
             # every side either touches a wall (within 1 mm) or keeps the gap to it
             sides = np.array([pts[:, 0].min(), w - pts[:, 0].max(), pts[:, 1].min(), h - pts[:, 1].max()])
@@ -195,16 +174,14 @@ def generate_room(spec: RoomSpec | None = None, seed: int = 0, *, robot: str | R
             iy = np.clip((check_pts[:, 1] / res).astype(int), 0, ny - 1)
             if clear[ix * ny + iy].min() < gap - res:  # a cell centre is <= 3.6 cm from any point in it
                 continue
-            near_new = min(float(np.min(_sdf("cylinder" if k == "cylinder" else "box", g, check_pts)))
-                           for k, _, g in placed)
-            near_old = float(np.min(_sdf(gkind, gparams, outline)))
+            near_new = min(float(np.min(other.distance(check_pts[:, 0], check_pts[:, 1]))) for _, _, other in placed)
+            near_old = float(np.min(shape.distance(outline[:, 0], outline[:, 1])))
             if min(near_new, near_old) < gap:
                 continue
-        area = _area(kind, geom if kind == "partition" else params, spec)
-        placed.append((kind, params, gparams))
+        placed.append((kind, params, shape))
         outline = np.concatenate([outline, pts])
-        clear = np.minimum(clear, _sdf(gkind, gparams, cells))
-        covered += area / floor
+        clear = np.minimum(clear, shape.distance(cells[:, 0], cells[:, 1]))
+        covered += _area(kind, shape, length, spec) / floor
     if covered < spec.density - _TOL:
         raise ScenarioError(f"density {spec.density} is not reachable with gap {gap} m in a {w} x {h} m room "
                             f"(reached {covered:.3f} in {draws} draws); lower the density or the gap")

@@ -41,7 +41,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from fanav_trl.sim.scenario import Box, Scenario, ScenarioError, Task
+from fanav_trl.sim.scenario import Scenario, ScenarioError, Task
 
 __all__ = ["RoomGeometry", "TaskStats", "RoomStats", "task_stats", "room_stats", "partitions_crossed"]
 
@@ -59,14 +59,6 @@ _MOVES = (
     ((2, -1), ((1, 0), (1, -1))),
     ((1, -2), ((0, -1), (1, -1))),
 )
-
-
-def _box_distance(b: Box, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-    c, s = math.cos(b.yaw), math.sin(b.yaw)
-    dx, dy = px - b.x, py - b.y
-    lx, ly = c * dx + s * dy, -s * dx + c * dy
-    qx, qy = np.abs(lx) - b.sx / 2, np.abs(ly) - b.sy / 2
-    return np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0)) + np.minimum(np.maximum(qx, qy), 0.0)
 
 
 @dataclass(frozen=True)
@@ -113,8 +105,7 @@ class RoomGeometry:
         self.shape = (nx, ny)
         cx, cy = (np.arange(nx) + 0.5) * resolution, (np.arange(ny) + 0.5) * resolution
         px, py = np.meshgrid(cx, cy, indexing="ij")
-        prims = [_box_distance(b, px, py) for b in scenario.all_boxes()]
-        prims += [np.hypot(px - c.x, py - c.y) - c.r for c in scenario.cylinders]
+        prims = [shape.distance(px, py) for shape in (*scenario.all_boxes(), *scenario.cylinders)]
         d = np.stack(prims)  # (n_prims, nx, ny) signed distances
         self.sdf = d.min(axis=0)
         self.free = self.sdf >= self.radius
@@ -142,19 +133,8 @@ class RoomGeometry:
 
     def _surface_points(self, spacing: float) -> np.ndarray:
         """Points every ``spacing`` m on the obstacles' outlines that lie on the union's surface."""
-        sc, pts = self.scenario, []
-        for b in sc.all_boxes():
-            c, s = math.cos(b.yaw), math.sin(b.yaw)
-            corners = np.array([[-b.sx, -b.sy], [b.sx, -b.sy], [b.sx, b.sy], [-b.sx, b.sy]]) / 2
-            corners = corners @ np.array([[c, s], [-s, c]]) + np.array([b.x, b.y])
-            for a, e in zip(corners, np.roll(corners, -1, axis=0)):
-                k = max(2, int(math.ceil(np.hypot(*(e - a)) / spacing)) + 1)
-                pts.append(a + np.linspace(0.0, 1.0, k)[:, None] * (e - a))
-        for cy in sc.cylinders:
-            k = max(8, int(math.ceil(2 * math.pi * cy.r / spacing)))
-            t = np.linspace(0.0, 2 * math.pi, k, endpoint=False)
-            pts.append(np.stack([cy.x + cy.r * np.cos(t), cy.y + cy.r * np.sin(t)], axis=1))
-        pts = np.concatenate(pts)
+        sc = self.scenario
+        pts = np.concatenate([shape.outline(spacing) for shape in (*sc.all_boxes(), *sc.cylinders)])
         pts = pts[sc.signed_distance(pts) > -1e-6]  # drop outline points buried inside another obstacle
         inside = (pts[:, 0] > -1e-6) & (pts[:, 0] < sc.width + 1e-6) & (pts[:, 1] > -1e-6) & (
             pts[:, 1] < sc.height + 1e-6)

@@ -133,12 +133,40 @@ class Box:
     sy: float
     yaw: float = 0.0
 
+    def distance(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        """Exact signed distance (m) from points ``(px, py)`` to the box (negative inside)."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        dx, dy = px - self.x, py - self.y
+        qx, qy = np.abs(c * dx + s * dy) - self.sx / 2, np.abs(-s * dx + c * dy) - self.sy / 2
+        return np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0)) + np.minimum(np.maximum(qx, qy), 0.0)
+
+    def corners(self) -> np.ndarray:
+        """``(4, 2)`` corners (m), counter-clockwise."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        loc = np.array([[-self.sx, -self.sy], [self.sx, -self.sy], [self.sx, self.sy], [-self.sx, self.sy]]) / 2
+        return loc @ np.array([[c, s], [-s, c]]) + np.array([self.x, self.y])
+
+    def outline(self, spacing: float = 0.02) -> np.ndarray:
+        """Points at most ``spacing`` m apart along the box's outline, corners included."""
+        k = self.corners()
+        return np.concatenate([a + np.linspace(0.0, 1.0, max(2, math.ceil(np.hypot(*(b - a)) / spacing) + 1))[:, None]
+                               * (b - a) for a, b in zip(k, np.roll(k, -1, axis=0))])
+
 
 @dataclass(frozen=True)
 class Cylinder:
     x: float
     y: float
     r: float
+
+    def distance(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        """Exact signed distance (m) from points ``(px, py)`` to the disc (negative inside)."""
+        return np.hypot(px - self.x, py - self.y) - self.r
+
+    def outline(self, spacing: float = 0.02) -> np.ndarray:
+        """Points at most ``spacing`` m apart on the circle."""
+        t = np.linspace(0.0, 2 * math.pi, max(12, math.ceil(2 * math.pi * self.r / spacing)), endpoint=False)
+        return np.stack([self.x + self.r * np.cos(t), self.y + self.r * np.sin(t)], axis=1)
 
 
 @dataclass(frozen=True)
@@ -200,16 +228,8 @@ class Scenario:
         xy = np.asarray(xy, dtype=np.float64)
         px, py = xy[..., 0], xy[..., 1]
         best = np.full(px.shape, np.inf)
-        for b in self.all_boxes():
-            c, s = math.cos(b.yaw), math.sin(b.yaw)
-            dx, dy = px - b.x, py - b.y
-            lx, ly = c * dx + s * dy, -s * dx + c * dy
-            qx, qy = np.abs(lx) - b.sx / 2, np.abs(ly) - b.sy / 2
-            outside = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
-            inside = np.minimum(np.maximum(qx, qy), 0.0)
-            best = np.minimum(best, outside + inside)
-        for cy in self.cylinders:
-            best = np.minimum(best, np.hypot(px - cy.x, py - cy.y) - cy.r)
+        for shape in (*self.all_boxes(), *self.cylinders):
+            best = np.minimum(best, shape.distance(px, py))
         return best
 
     def tasks(self, trial: int | str) -> tuple[Task, ...]:
