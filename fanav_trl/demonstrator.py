@@ -51,6 +51,7 @@ __all__ = [
     "DistillConfig",
     "MixturePolicy",
     "NoisyPolicy",
+    "NOISE_KINDS",
     "NoiseConfig",
     "distill_demonstrator",
     "dagger_round",
@@ -82,23 +83,57 @@ class DistillConfig:
     out: str = "results/demonstrator"
 
 
+NOISE_KINDS = ("none", "gaussian", "correlated", "sample")
+
+
 @dataclass
 class NoiseConfig:
-    """Collection noise around the demonstrator's deterministic action.
+    """Behaviour noise of a collection policy (what makes it stochastic); actions stay in the robot's bounds.
 
-    ``std``: Gaussian std per action dim (m/s, rad/s); ``burst_prob``: per-step chance that a burst of
-    ``burst_len`` uniformly random actions starts.  Actions are clipped to the robot's bounds.
+    ``kind``:
+
+    * ``"none"``: the deterministic (mean) action;
+    * ``"gaussian"``: mean action + white Gaussian noise of std ``std`` per action dim (m/s, rad/s),
+      clipped to the bounds;
+    * ``"correlated"``: mean action + an AR(1) (discrete Ornstein-Uhlenbeck) noise
+      ``e_t = corr * e_{t-1} + sqrt(1 - corr**2) * std * eps_t`` (stationary std ``std``, restarted
+      from ``e_0 = std * eps_0`` at every episode start), clipped to the bounds;
+    * ``"sample"``: a draw from the actor's own TanhNormal with its scale multiplied by ``scale``
+      (``scale=1``: the policy's own distribution; ``0``: the mean action).  Needs an actor of
+      :func:`fanav_trl.learn.models.make_actor`.
+
+    ``burst_prob``: per-step chance that a burst of ``burst_len`` uniformly random actions starts
+    (on top of any kind).  ``NoiseConfig()`` is noise-free; ``NoiseConfig(std=(0.1, 0.5))`` is
+    white Gaussian noise (the kind defaults to ``"gaussian"``).
     """
 
     std: tuple[float, float] = (0.0, 0.0)
     burst_prob: float = 0.0
     burst_len: tuple[int, int] = (3, 8)
+    kind: str = "gaussian"
+    corr: float = 0.0
+    scale: float = 1.0
 
     def __post_init__(self):
+        if self.kind not in NOISE_KINDS:
+            raise ValueError(f"NoiseConfig.kind={self.kind!r}: use one of {list(NOISE_KINDS)}")
         if any(s < 0 for s in self.std) or not 0.0 <= self.burst_prob <= 1.0:
             raise ValueError(f"NoiseConfig needs std >= 0 and 0 <= burst_prob <= 1, got {self}")
+        if self.scale < 0:
+            raise ValueError(f"NoiseConfig.scale must be >= 0 (a multiplier of the policy's std), got {self.scale}")
+        if not 0.0 <= self.corr < 1.0:
+            raise ValueError(f"NoiseConfig.corr must be in [0, 1) (AR(1) coefficient), got {self.corr}")
         if not 1 <= self.burst_len[0] <= self.burst_len[1]:
             raise ValueError(f"NoiseConfig.burst_len must be (lo, hi), 1 <= lo <= hi; got {self.burst_len}")
+
+    @property
+    def stochastic(self) -> bool:
+        """Whether the actions differ from the mean action at all."""
+        if self.burst_prob > 0:
+            return True
+        if self.kind == "sample":
+            return self.scale > 0
+        return self.kind != "none" and any(s > 0 for s in self.std)
 
 
 def _deterministic(actor, td: TensorDictBase) -> torch.Tensor:
@@ -136,32 +171,83 @@ class MixturePolicy(TensorDictModuleBase):
 
 
 class NoisyPolicy(TensorDictModuleBase):
-    """A demonstrator actor used as a collector policy: deterministic action + :class:`NoiseConfig`."""
+    """A collection policy: the mean action of ``actor`` plus the behaviour noise of :class:`NoiseConfig`.
 
-    def __init__(self, actor, noise: NoiseConfig | None = None, seed: int = 0):
+    ``actor``: a :func:`~fanav_trl.learn.models.make_actor` actor (the demonstrator, or any saved
+    actor such as an RL policy; its mean is its deterministic action), or any policy module that
+    writes ``"action"`` (e.g. the :class:`~fanav_trl.sim.expert.PlannerExpert`; then pass the action
+    bounds ``low`` / ``high``, and ``kind="sample"`` is refused).  Writes the executed ``"action"``.
+    Every draw comes from one ``torch.Generator`` seeded by ``seed``; each step draws the same
+    numbers whatever the state (reproducible streams).  ``noise.kind="correlated"`` restarts its
+    noise where ``"is_init"`` (TorchRL's ``InitTracker``) is True.
+    """
+
+    def __init__(self, actor, noise: NoiseConfig | None = None, seed: int = 0, *, low=None, high=None):
         super().__init__()
         self.actor = actor
         self.noise = noise or NoiseConfig()
-        cfg = actor.fanav_config
-        self.low = torch.tensor(cfg["action_low"])
-        self.high = torch.tensor(cfg["action_high"])
-        self.obs_dim = int(cfg["obs_dim"])
-        self.in_keys, self.out_keys = ["observation"], ["action"]
+        cfg = getattr(actor, "fanav_config", None)
+        self.is_actor = cfg is not None
+        if self.is_actor:
+            low, high = cfg["action_low"], cfg["action_high"]
+        elif low is None or high is None:
+            raise ValueError("NoisyPolicy around a policy that is not a fanav_trl actor needs low= and high= "
+                             "(the action bounds)")
+        if self.noise.kind == "sample" and not self.is_actor:
+            raise ValueError("NoiseConfig.kind='sample' needs an actor with an action distribution "
+                             "(fanav_trl.learn.models.make_actor); use 'gaussian' or 'correlated' for this policy")
+        self.low = torch.as_tensor(low, dtype=torch.float32)
+        self.high = torch.as_tensor(high, dtype=torch.float32)
+        in_keys = ["observation"] if self.is_actor else list(getattr(actor, "in_keys", ["observation"]))
+        if self.noise.kind == "correlated":
+            in_keys.append("is_init")
+        self.in_keys, self.out_keys = list(dict.fromkeys(in_keys)), ["action"]
         self._gen = torch.Generator().manual_seed(int(seed))
         self._burst: torch.Tensor | None = None
+        self._ar: torch.Tensor | None = None
 
     def set_seed(self, seed: int) -> None:
         self._gen.manual_seed(int(seed))
         self._burst = None
+        self._ar = None
+
+    def _eps(self, td: TensorDictBase, shape) -> torch.Tensor:
+        """Standard normal draws ``[m, d]``: white, or AR(1) with unit stationary variance (correlated)."""
+        eps = torch.randn(shape, generator=self._gen)
+        nz = self.noise
+        if nz.kind != "correlated":
+            return eps
+        if self._ar is None or self._ar.shape != shape:  # first step: start every stream afresh
+            self._ar = eps
+            return self._ar
+        init = td.get("is_init", None)
+        restart = (torch.zeros(shape[0], dtype=torch.bool) if init is None
+                   else init.reshape(-1).to(torch.bool).cpu())
+        ar = nz.corr * self._ar + (1.0 - nz.corr**2) ** 0.5 * eps
+        self._ar = torch.where(restart[:, None], eps, ar)
+        return self._ar
 
     @torch.no_grad()
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        a = _deterministic(self.actor, td)
-        shape, nz = a.shape, self.noise
-        flat = a.reshape(-1, shape[-1])
+        nz = self.noise
+        if self.is_actor and nz.kind == "sample":
+            params = self.actor.module[0](td.select("observation").clone(False))
+            loc, scale = params["loc"], params["scale"]
+            shape = loc.shape
+            eps = self._eps(td, loc.reshape(-1, shape[-1]).shape).reshape(shape).to(loc.dtype)
+            u = loc + nz.scale * scale * eps
+            # TorchRL's TanhNormal transform (tanh, then the affine map onto [low, high]), same rounding
+            a = (self.high + self.low) / 2 + (self.high - self.low) / 2 * torch.tanh(u)
+        elif self.is_actor:
+            a = _deterministic(self.actor, td)
+        else:
+            a = self.actor(td)["action"]
+        shape = a.shape
+        flat = a.reshape(-1, shape[-1]).float()
         m = flat.shape[0]
-        if any(s > 0 for s in nz.std):
-            flat = flat + torch.randn(flat.shape, generator=self._gen) * torch.tensor(nz.std)
+        if nz.kind in ("gaussian", "correlated"):
+            eps = self._eps(td, flat.shape)  # drawn every step, even with std 0: reproducible streams
+            flat = flat + eps * torch.tensor(nz.std, dtype=flat.dtype)
         if nz.burst_prob > 0:
             if self._burst is None or self._burst.shape[0] != m:
                 self._burst = torch.zeros(m, dtype=torch.long)
@@ -309,11 +395,13 @@ def distill_demonstrator(config: DistillConfig | None = None, *, progress: bool 
 
 
 def load_demonstrator(path: str | Path, noise: NoiseConfig | None = None, seed: int = 0) -> NoisyPolicy:
-    """Load a saved demonstrator (``weights_only=True``) as a collector policy with collection noise."""
+    """Load a saved actor (``weights_only=True``) as a collector policy with behaviour noise.
+
+    ``path``: a ``.pt`` written by :func:`fanav_trl.learn.models.save_actor` (the demonstrator, or
+    any actor of that family, e.g. an RL policy), or a folder holding ``demonstrator.pt``."""
     path = Path(path)
     if path.is_dir():
         path = path / "demonstrator.pt"
     actor = load_actor(path)
     actor.eval()
     return NoisyPolicy(actor, noise, seed=seed)
-

@@ -20,6 +20,10 @@ obstacles), while the demonstrator's success data stays clean.  Each step writes
 ``"injected"`` (bool ``[1]``: this action came from the bad controller); the episode's regime is its
 last step's value.
 
+``recipes/collect.py`` arms episodes only with ``inject=near_miss``; its default (``inject=none``,
+``p_arm=0``) leaves every action to the stochastic data policy (:class:`fanav_trl.demonstrator.NoisyPolicy`),
+so D_col is the policy's own collisions, as in the paper.
+
 Every random draw comes from a ``numpy.random.Generator`` seeded by ``seed``.  This module lives at
 the package top (not in ``learn/``) because its factories build simulator objects.
 """
@@ -173,30 +177,36 @@ def make_collect_env(scenario: str, robot: str, num_envs: int, seed: int, max_st
 
 
 def make_collect_policy(policy: str, scenario: str, robot: str, seed: int, *, injection: NearMissConfig,
-                        expert_p_random: float = 0.0, expert_burst_prob: float = 0.0,
-                        demo_std: tuple[float, float] = (0.0, 0.0), demo_burst_prob: float = 0.0,
+                        noise=None, expert_p_random: float = 0.0, expert_burst_prob: float = 0.0,
                         lidar_bins: int = 36, loader=None):
-    """The collection policy: ``policy="expert"`` (PlannerExpert, with its own random-action
-    injection ``expert_p_random`` / ``expert_burst_prob``) or a demonstrator checkpoint path (loaded
-    with ``fanav_trl.demonstrator.load_demonstrator(path, noise, seed)`` with Gaussian action noise
-    ``demo_std`` (m/s, rad/s) and random bursts ``demo_burst_prob``, or with ``loader(path)`` if
-    given), wrapped in a :class:`NearMissInjector`; every draw is seeded from ``seed``."""
+    """The collection policy, wrapped in a :class:`NearMissInjector` (``injection.p_arm=0``: never
+    branches, every row is the data policy's own); every draw is seeded from ``seed``.
+
+    ``policy="expert"``: the :class:`~fanav_trl.sim.expert.PlannerExpert` (with its own random-action
+    injection ``expert_p_random`` / ``expert_burst_prob``), plus ``noise`` on its action if that is
+    stochastic (``gaussian`` / ``correlated`` only: it has no distribution to ``sample``).  Otherwise
+    ``policy`` is an actor checkpoint of :func:`fanav_trl.learn.models.save_actor` (the demonstrator or
+    an RL policy), loaded with ``fanav_trl.demonstrator.load_demonstrator(path, noise, seed)`` (or with
+    ``loader(path)`` if given).  ``noise``: a :class:`fanav_trl.demonstrator.NoiseConfig` (None: the
+    deterministic mean action)."""
+    from fanav_trl.demonstrator import NoiseConfig, NoisyPolicy, load_demonstrator
     from fanav_trl.sim.env import OBS_RANGE
     from fanav_trl.sim.expert import InjectionConfig, PlannerExpert
     from fanav_trl.sim.scenario import load_robot
 
     prof = load_robot(robot)
+    noise = noise or NoiseConfig()
     ss = np.random.SeedSequence([int(seed), 7])
     s_base, s_inj = (int(s.generate_state(1)[0]) for s in ss.spawn(2))
     if policy == "expert":
         inj = InjectionConfig(p_random=expert_p_random, burst_prob=expert_burst_prob)
         base = PlannerExpert(scenario, robot, seed=s_base, injection=inj)
+        if noise.stochastic:
+            base = NoisyPolicy(base, noise, seed=s_base + 1, low=[prof.v_min, -prof.w_max],
+                               high=[prof.v_max, prof.w_max])
     elif loader is not None:
         base = loader(policy)
     else:
-        from fanav_trl.demonstrator import NoiseConfig, load_demonstrator
-
-        noise = NoiseConfig(std=tuple(float(x) for x in demo_std), burst_prob=float(demo_burst_prob))
         base = load_demonstrator(policy, noise=noise, seed=s_base)
     return NearMissInjector(base, v_max=prof.v_max, w_max=prof.w_max, lidar_bins=lidar_bins,
                             obs_range=OBS_RANGE, config=injection, seed=s_inj)

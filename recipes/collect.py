@@ -3,26 +3,79 @@
 Usage::
 
     python recipes/collect.py                                  # 200k transitions, 9:1, SEnv1
-    python recipes/collect.py out=data/small total=5000 policy=expert workers=2
-    python recipes/collect.py policy=results/demonstrator/demonstrator.pt
+    python recipes/collect.py out=data/small total=5000 policy=expert noise=gaussian workers=2
+    python recipes/collect.py policy=results/rl_policy/rl_policy.pt noise_scale=1   # an RL policy, as sampled
+    python recipes/collect.py inject=near_miss noise=none      # the old way: clean mean + injected branches
+    python recipes/collect.py calibrate=1                      # choose the noise level (no collection)
 
 Every setting is a field of :class:`CollectConfig`; override any with ``key=value``.
 
 What it does
 ------------
-The policy (``policy=auto``: the LiDAR demonstrator checkpoint at ``demonstrator`` if it exists,
-else the privileged ``PlannerExpert``; or ``expert``; or a checkpoint path) drives ``num_envs``
-robots of a batched ``NavEnv`` per worker on random start/goal pairs, through
-``torchrl.collectors.Collector`` (``workers=1``) or ``MultiSyncCollector`` (``workers>1``, one
-process per worker).  :class:`fanav_trl.learn.data.EpisodeSplitter` turns the batches into whole
-episodes: successes go to D_exp, collisions to D_col, timeouts to the timeout store (kept, unused
-by default).  Failures are the demonstrator's own collisions plus near-miss branches
-(:mod:`fanav_trl.injection`): an *armed* episode (probability ``p_arm``) follows the demonstrator
-until it comes within ``near_range`` m of an obstacle, then a bad controller drives until the end.
-Armed episodes that still succeed are dropped (their actions are not the demonstrator's), so D_exp
-holds only clean demonstrations.  ``p_arm`` adapts after every segment so that the success:
-collision *row* ratio approaches ``exp_ratio : 1 - exp_ratio``; a side that reached its target takes
-no more episodes.
+A *stochastic* data policy drives ``num_envs`` robots of a batched ``NavEnv`` per worker on random
+start/goal pairs, through ``torchrl.collectors.Collector`` (``workers=1``) or ``MultiSyncCollector``
+(``workers>1``, one process per worker).  :class:`fanav_trl.learn.data.EpisodeSplitter` splits its
+own episodes by outcome, as in the paper: successes go to D_exp, collisions to D_col, timeouts to
+the timeout store (kept apart, unused by default).  The stored ``"action"`` of every row is the
+action the env executed (the sampled one, not the policy's mean).
+
+* ``policy``: ``auto`` (the LiDAR demonstrator checkpoint at ``demonstrator`` if it exists, else the
+  privileged ``PlannerExpert``), ``demonstrator`` (that checkpoint, required), ``expert``, or the path
+  of any actor checkpoint written by :func:`fanav_trl.learn.models.save_actor` (e.g. an RL policy,
+  ``results/rl_policy/rl_policy.pt``; the same actor family as the demonstrator).
+* ``noise`` (:class:`fanav_trl.demonstrator.NoiseConfig`): ``sample`` draws from the actor's own
+  TanhNormal with its scale multiplied by ``noise_scale`` (``1``: the policy's own distribution, the
+  natural choice for an RL policy; the DAgger demonstrator was fitted by regression, so its scale
+  head is untrained, about 1, and ``noise_scale`` sets its spread); ``gaussian`` adds white noise of
+  std ``noise_std`` = (v [m/s], w [rad/s]) to the mean action; ``correlated`` adds an AR(1)
+  (Ornstein-Uhlenbeck) noise of stationary std ``noise_std`` and coefficient ``noise_corr`` per 0.2 s
+  step; ``none`` is the deterministic mean.  The PlannerExpert has no distribution: ``gaussian``,
+  ``correlated`` or ``none`` only.
+* The default ``noise=sample noise_scale=0.424`` is the level that calibration chose for the
+  committed demonstrator on random SEnv1 tasks (``results/datasets/calibration_demonstrator.json``,
+  written by ``python recipes/collect.py calibrate=1 noise_scale=0.4 calib_tol=0.02
+  calib_budget_s=900``: 5 points of 20k frames, 11 min with one worker): its own episodes there
+  succeeded 79.8%, collided 15.3% and timed out 5.0% (262 episodes), a collision share of 9.4% of
+  the success + collision rows (target 10%; the points at 0.40-0.44 measured 8.6-9.4%, at 0.48
+  12.0%), so a collection comes out near 9:1 by itself (the side that fills first drops its
+  surplus episodes until the other is full).
+* ``inject``: ``none`` (default: every row is the data policy's own action) or ``near_miss``
+  (:mod:`fanav_trl.injection`): an *armed* episode (probability ``p_arm``) follows the policy until it
+  comes within ``near_range`` m of an obstacle, then a bad controller drives until the end; armed
+  episodes that still succeed are dropped (their actions are not the policy's), and ``p_arm`` adapts
+  after every segment so that the success:collision *row* ratio approaches
+  ``exp_ratio : 1 - exp_ratio``.  Without injection nothing adapts: the ratio comes from the noise.
+* Either way, once a side reached its target its further episodes are dropped (not stored; counted
+  in ``metadata.json`` ``stats.dropped``) until the other side reaches its own.
+
+Calibration (``calibrate=1``)
+-----------------------------
+:func:`calibrate_noise` searches the noise level (``noise_scale`` for ``sample``, a factor on
+``noise_std`` for ``gaussian`` / ``correlated``, starting from the configured value) so that the
+policy's own episodes (no injection) give a collision share of the success + collision *rows* near
+``1 - exp_ratio``.  Every point runs ``calib_frames`` env frames with the same segment rule as the
+collection (episodes started within the budget, run to their end) on NavEnv's *random* tasks of
+``scenario`` (``tasks=None``), with seeds of their own (``SeedSequence([seed, 0, 0xCA1])``, never a
+collection segment's): no evaluation or validation task is read.  The search brackets the target
+(doubling or halving the level), then interpolates, for at most ``calib_points`` points (and no
+point that would end after ``calib_budget_s`` seconds), stopping early within ``calib_tol`` (10%) of it;
+the point measured closest to the target is chosen.  It prints and writes ``calib_out`` (default
+``results/datasets/calibration_<policy name>.json``): the chosen settings, every point's success /
+collision / timeout rates and row share, and the wall time.  Nothing is collected.
+``calibration=<that file>`` collects with the noise it chose (the file must match the policy
+checkpoint, scenario, robot and noise kind) and records it in ``metadata.json``.
+
+metadata.json
+-------------
+``config`` holds every setting that determines the data (a resumed run must match it).  ``stats``
+holds: ``frames`` / ``seconds``; ``by_regime`` and ``rows_by_regime`` (episodes and rows finished
+per regime and outcome, dropped ones included); ``stored`` (episodes and rows stored per outcome,
+``natural`` = the data policy's own actions, ``injected`` = branches of a bad controller);
+``dropped`` (``surplus_exp`` / ``surplus_col``: episodes of a side that was already full,
+``injected_success``, ``late``: started after a segment's budget); ``data_policy`` (the policy's own
+success / collision / timeout rates and collision row share over all its un-injected (regime 0)
+episodes, stored or dropped); ``noise`` (the noise as applied) and ``calibration`` (the file's
+content, if ``calibration=`` was given).
 
 Segments, resume and determinism
 --------------------------------
@@ -49,6 +102,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
+import shlex
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -59,6 +115,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from fanav_trl.demonstrator import NOISE_KINDS, NoiseConfig  # noqa: E402
 from fanav_trl.injection import REGIMES, NearMissConfig, make_collect_env, make_collect_policy  # noqa: E402
 from fanav_trl.learn.data import (  # noqa: E402
     OUTCOMES,
@@ -66,9 +123,14 @@ from fanav_trl.learn.data import (  # noqa: E402
     DatasetWriter,
     EpisodeSplitter,
     check_dataset,
+    library_versions,
 )
 
+ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DEMONSTRATOR = "results/demonstrator/demonstrator.pt"  # recipes/demonstrator.py default out
+CALIBRATION_KIND = "fanav_trl.noise_calibration"
+CALIB_SEED_TAG = (0, 0xCA1)  # calibration seeds: SeedSequence([seed, 0, 0xCA1]), no segment's (seed, k)
+NATURAL_REGIMES = (0, 1)  # clean, armed but never triggered: the data policy's own actions
 
 
 @dataclass
@@ -76,8 +138,8 @@ class CollectConfig:
     out: str = "data/SEnv1_200k"  # dataset folder
     scenario: str = "SEnv1"
     robot: str = "turtlebot"
-    policy: str = "auto"  # auto | expert | <demonstrator checkpoint path>
-    demonstrator: str = DEFAULT_DEMONSTRATOR  # checkpoint used by policy=auto
+    policy: str = "auto"  # auto | expert | demonstrator | <actor checkpoint path (save_actor)>
+    demonstrator: str = DEFAULT_DEMONSTRATOR  # checkpoint used by policy=auto / policy=demonstrator
     total: int = 200_000  # target transitions in D_exp + D_col
     exp_ratio: float = 0.9  # success share of those rows (9:1)
     seed: int = 0
@@ -88,22 +150,36 @@ class CollectConfig:
     max_steps: int = 200  # episode step limit (the robot profile's 200 at 5 Hz = 40 s)
     timeout_capacity: int = 0  # rows reserved for timeouts; 0 -> 10% of total
     keep_scan: bool = False  # also store the 1080 LiDAR ranges per row
-    inject: str = "near_miss"  # near_miss | none
-    p_arm: float = 0.2  # initial share of armed episodes (adapted per segment)
+    # behaviour noise of the data policy (fanav_trl.demonstrator.NoiseConfig)
+    noise: str = "sample"  # sample | gaussian | correlated | none
+    noise_scale: float = 0.424  # sample: multiplier of the actor's own std (calibrated, see the docstring)
+    noise_std: tuple[float, ...] = (0.05, 0.3)  # gaussian / correlated: std of (v [m/s], w [rad/s])
+    noise_corr: float = 0.8  # correlated: AR(1) coefficient per step, in (0, 1)
+    demo_burst_prob: float = 0.0  # random-action bursts (per step), on top of any noise
+    # failure injection (off by default: D_col is the policy's own collisions)
+    inject: str = "none"  # none | near_miss
+    p_arm: float = 0.2  # initial share of armed episodes (adapted per segment; near_miss only)
     near_range: float = 0.45  # m, min LiDAR range (from the centre) that triggers a branch
     min_step: int = 3  # earliest step of a branch
     modes: tuple[str, ...] = ("noise", "goal", "frozen")
     expert_p_random: float = 0.0  # PlannerExpert's own random-action injection (per step)
     expert_burst_prob: float = 0.0
-    demo_std: tuple[float, ...] = (0.0, 0.0)  # demonstrator Gaussian action noise (m/s, rad/s)
-    demo_burst_prob: float = 0.0  # demonstrator random-action bursts (per step)
     probe: int = 0  # frames without any collision before giving up; 0 -> max(2 segments, 10% total)
+    # calibration of the noise level (calibrate=1: search, write calib_out, collect nothing)
+    calibrate: bool = False
+    calib_frames: int = 20_000  # env frames per calibration point
+    calib_points: int = 5  # most points evaluated
+    calib_budget_s: float = 0.0  # start no new point that would end after this wall time (0 = no limit)
+    calib_tol: float = 0.1  # stop once a point's row share is within calib_tol * target of the target
+    calib_out: str = ""  # default results/datasets/calibration_<policy name>.json
+    calibration: str = ""  # a calib_out file: collect with the noise it chose (recorded in metadata)
     # runtime only (not part of the dataset identity)
     progress: bool = True
     durable: bool = True
     max_segments: int = 0  # stop after this many segments in this invocation (0 = no limit; tests)
 
-    RUNTIME = ("out", "progress", "durable", "max_segments", "demonstrator")
+    RUNTIME = ("out", "progress", "durable", "max_segments", "demonstrator", "calibrate", "calib_frames",
+               "calib_points", "calib_budget_s", "calib_tol", "calib_out", "calibration")
 
     def identity(self) -> dict:
         """The settings that determine the data (stored in metadata.json, compared on resume)."""
@@ -155,26 +231,111 @@ def check_config(cfg: CollectConfig) -> None:
     if cfg.workers < 1 or cfg.num_envs < 1 or cfg.frames_per_batch < 1:
         errs.append("workers, num_envs and frames_per_batch must be >= 1")
     if cfg.inject not in ("near_miss", "none"):
-        errs.append(f"inject={cfg.inject!r}: use near_miss or none")
+        errs.append(f"inject={cfg.inject!r}: use none or near_miss")
     if not 0.0 <= cfg.p_arm <= 1.0:
         errs.append(f"p_arm={cfg.p_arm} must be in [0, 1]")
     if cfg.segment < cfg.workers * cfg.num_envs * cfg.frames_per_batch:
         errs.append(f"segment={cfg.segment} frames is smaller than one collector batch "
                     f"({cfg.workers * cfg.num_envs * cfg.frames_per_batch}); raise segment")
+    errs += noise_errors(cfg)
+    if cfg.calibrate:
+        target = 1.0 - cfg.exp_ratio
+        if not 0.0 < target < 1.0:
+            errs.append(f"calibrate=1 aims at a collision row share 1 - exp_ratio = {target:g}, which must lie "
+                        "in (0, 1); set exp_ratio=0.9 for 9:1")
+        if cfg.calib_frames < cfg.workers * cfg.num_envs * cfg.frames_per_batch or cfg.calib_points < 1:
+            errs.append(f"calib_frames={cfg.calib_frames} must hold one collector batch "
+                        f"({cfg.workers * cfg.num_envs * cfg.frames_per_batch}) and calib_points >= 1")
+        if cfg.noise == "none" or noise_level(cfg) <= 0:
+            errs.append("calibrate=1 scales the configured noise level: pick noise=sample|gaussian|correlated "
+                        "and a starting level > 0 (noise_scale for sample, noise_std for the others)")
     if errs:
         raise SystemExit("bad config: " + "; ".join(errs))
 
 
+def noise_errors(cfg: CollectConfig) -> list[str]:
+    errs = []
+    if cfg.noise not in NOISE_KINDS:
+        errs.append(f"noise={cfg.noise!r} is not a noise kind: use one of {'|'.join(NOISE_KINDS)}")
+    if len(cfg.noise_std) != 2:
+        errs.append(f"noise_std={','.join(map(str, cfg.noise_std))}: give two stds, v [m/s],w [rad/s] (e.g. 0.05,0.3)")
+    elif any(not s >= 0 for s in cfg.noise_std):
+        errs.append(f"noise_std={','.join(map(str, cfg.noise_std))} must be >= 0 (std of v [m/s], w [rad/s])")
+    if not cfg.noise_scale >= 0:
+        errs.append(f"noise_scale={cfg.noise_scale} must be >= 0 (a multiplier of the policy's std; 1 = its own)")
+    if cfg.noise == "correlated" and not 0.0 < cfg.noise_corr < 1.0:
+        errs.append(f"noise_corr={cfg.noise_corr}: noise=correlated needs an AR(1) coefficient in (0, 1), e.g. 0.8")
+    if not 0.0 <= cfg.demo_burst_prob <= 1.0:
+        errs.append(f"demo_burst_prob={cfg.demo_burst_prob} must be in [0, 1]")
+    return errs
+
+
+def noise_level(cfg: CollectConfig) -> float:
+    """The scalar that calibration scales: ``noise_scale`` (sample) or the largest ``noise_std``."""
+    return float(cfg.noise_scale) if cfg.noise == "sample" else float(max(cfg.noise_std, default=0.0))
+
+
+def with_noise_factor(cfg: CollectConfig, factor: float) -> CollectConfig:
+    """``cfg`` with its noise level multiplied by ``factor`` (noise_scale, or both noise_std entries)."""
+    if cfg.noise == "sample":
+        return dataclasses.replace(cfg, noise_scale=float(cfg.noise_scale) * factor)
+    return dataclasses.replace(cfg, noise_std=tuple(float(s) * factor for s in cfg.noise_std))
+
+
+def noise_config(cfg: CollectConfig) -> NoiseConfig:
+    return NoiseConfig(kind=cfg.noise, std=tuple(float(x) for x in cfg.noise_std), corr=float(cfg.noise_corr),
+                       scale=float(cfg.noise_scale), burst_prob=float(cfg.demo_burst_prob))
+
+
+def noise_settings(cfg: CollectConfig) -> dict:
+    """The noise as applied (for metadata.json and the calibration file)."""
+    d = {"noise": cfg.noise, "demo_burst_prob": cfg.demo_burst_prob}
+    if cfg.noise == "sample":
+        d["noise_scale"] = cfg.noise_scale
+    elif cfg.noise in ("gaussian", "correlated"):
+        d["noise_std"] = list(cfg.noise_std)
+        if cfg.noise == "correlated":
+            d["noise_corr"] = cfg.noise_corr
+    return d
+
+
 def resolve_policy(cfg: CollectConfig) -> None:
+    """``policy`` -> ``"expert"`` or the absolute path of a loadable actor checkpoint (else one-line exit)."""
     if cfg.policy == "auto":
         cfg.policy = cfg.demonstrator if Path(cfg.demonstrator).is_file() else "expert"
         if cfg.policy == "expert":
             print(f"[collect] no demonstrator checkpoint at {cfg.demonstrator}; using the PlannerExpert "
                   "(run recipes/demonstrator.py, or pass policy=<checkpoint>)")
+    elif cfg.policy == "demonstrator":
+        if not Path(cfg.demonstrator).is_file():
+            raise SystemExit(f"policy=demonstrator: no checkpoint at demonstrator={cfg.demonstrator!r}; run "
+                             "recipes/demonstrator.py, point demonstrator= at one, or use policy=expert")
+        cfg.policy = cfg.demonstrator
     elif cfg.policy != "expert" and not Path(cfg.policy).is_file():
-        raise SystemExit(f"policy={cfg.policy!r} is neither 'expert' nor an existing checkpoint file")
+        raise SystemExit(f"policy={cfg.policy!r} is not a data policy: use auto, expert, demonstrator or the path "
+                         "of an actor checkpoint (fanav_trl.learn.models.save_actor)")
     if cfg.policy != "expert":
+        from fanav_trl.learn.models import load_actor
+
+        try:
+            load_actor(cfg.policy)
+        except Exception as e:  # not a save_actor file: say so in one line
+            raise SystemExit(f"policy={cfg.policy!r} is not a loadable actor checkpoint ({type(e).__name__}: "
+                             f"{str(e).splitlines()[0] if str(e) else ''}); pass a .pt written by save_actor") from None
         cfg.policy = str(Path(cfg.policy).resolve())
+    elif cfg.noise == "sample":
+        raise SystemExit("noise=sample draws from an actor's action distribution and the PlannerExpert has none: "
+                         "use noise=gaussian (noise_std=v,w), noise=correlated or noise=none with policy=expert")
+
+
+def policy_name(policy: str) -> str:
+    return "expert" if policy == "expert" else Path(policy).stem
+
+
+def policy_digest(policy: str) -> str | None:
+    if policy == "expert":
+        return None
+    return hashlib.sha256(Path(policy).read_bytes()).hexdigest()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -184,17 +345,25 @@ def segment_seeds(seed: int, segment: int, workers: int) -> list[tuple[int, int]
     return [tuple(int(x) for x in s.generate_state(2) % (2**31 - 1)) for s in ss.spawn(workers)]
 
 
-def build_collector(cfg: CollectConfig, segment: int, p_arm: float):
+def calibration_seeds(seed: int, workers: int) -> list[tuple[int, int]]:
+    """(env seed, policy seed) per worker of every calibration point: ``SeedSequence([seed, 0, 0xCA1])``
+    (common random numbers across points; never a collection segment's ``[seed, k]``)."""
+    ss = np.random.SeedSequence([int(seed), *CALIB_SEED_TAG])
+    return [tuple(int(x) for x in s.generate_state(2) % (2**31 - 1)) for s in ss.spawn(workers)]
+
+
+def build_collector(cfg: CollectConfig, segment: int, p_arm: float, *, seeds=None):
+    """The segment's collector (``seeds``: (env, policy) seed per worker; default the segment's)."""
     from torchrl.collectors import Collector, MultiSyncCollector
 
     inj = NearMissConfig(p_arm=p_arm if cfg.inject == "near_miss" else 0.0, near_range=cfg.near_range,
                          min_step=cfg.min_step, modes=tuple(cfg.modes))
-    seeds = segment_seeds(cfg.seed, segment, cfg.workers)
+    seeds = seeds or segment_seeds(cfg.seed, segment, cfg.workers)
     envs = [functools.partial(make_collect_env, cfg.scenario, cfg.robot, cfg.num_envs, es, cfg.max_steps)
             for es, _ in seeds]
     pols = [functools.partial(make_collect_policy, cfg.policy, cfg.scenario, cfg.robot, ps, injection=inj,
-                              expert_p_random=cfg.expert_p_random, expert_burst_prob=cfg.expert_burst_prob,
-                              demo_std=tuple(float(x) for x in cfg.demo_std), demo_burst_prob=cfg.demo_burst_prob)
+                              noise=noise_config(cfg), expert_p_random=cfg.expert_p_random,
+                              expert_burst_prob=cfg.expert_burst_prob)
             for _, ps in seeds]
     fpb = cfg.num_envs * cfg.frames_per_batch
     if cfg.workers == 1:
@@ -216,33 +385,101 @@ def adapt_p_arm(p: float, need_exp: int, need_col: int, seg_exp: int, seg_col: i
     return float(min(1.0, max(0.01, p * min(3.0, max(1 / 3, want / seen)))))
 
 
+def _zeros():
+    return {o: 0 for o in OUTCOMES}
+
+
 def empty_stats() -> dict:
     return {
         "frames": 0,  # env steps simulated (accepted, dropped and discarded)
         "seconds": 0.0,  # collection wall time over all invocations
-        "by_regime": {name: {o: 0 for o in OUTCOMES} for name in REGIMES.values()},
-        "dropped": {"surplus": 0, "injected_success": 0, "late": 0},
+        "by_regime": {name: _zeros() for name in REGIMES.values()},  # episodes finished (dropped included)
+        "rows_by_regime": {name: _zeros() for name in REGIMES.values()},  # their rows
+        "stored": {s: {"episodes": _zeros(), "rows": _zeros()} for s in ("natural", "injected")},
+        "dropped": {"surplus": 0, "surplus_exp": 0, "surplus_col": 0, "injected_success": 0, "late": 0},
     }
 
 
-def summarize(stats: dict, counts: dict, targets: dict) -> dict:
+def outcome_rates(episodes: dict, rows: dict) -> dict:
+    """Success / collision / timeout rates of ``episodes`` and the collision share of exp + col rows."""
+    n = sum(episodes.values())
+    sc = rows["exp"] + rows["col"]
+    return {"episodes": n, "success_rate": episodes["exp"] / n if n else None,
+            "collision_rate": episodes["col"] / n if n else None,
+            "timeout_rate": episodes["timeout"] / n if n else None,
+            "rows": dict(rows), "collision_row_share": rows["col"] / sc if sc else None}
+
+
+def summarize(stats: dict, counts: dict, targets: dict, cfg: CollectConfig | None = None,
+              calibration: dict | None = None) -> dict:
     clean = stats["by_regime"]["clean"]
-    n_clean = sum(clean.values())
     out = dict(stats)
-    out["demonstrator_success_rate"] = clean["exp"] / n_clean if n_clean else None
-    out["demonstrator_collision_rate"] = clean["col"] / n_clean if n_clean else None
-    out["demonstrator_episodes"] = n_clean
+    own = outcome_rates(clean, stats["rows_by_regime"]["clean"])
+    out["data_policy"] = own  # the policy's own (un-injected) episodes, stored or dropped
+    out["demonstrator_success_rate"] = own["success_rate"]  # read by compare.py and inspect_dataset.py
+    out["demonstrator_collision_rate"] = own["collision_rate"]
+    out["demonstrator_episodes"] = own["episodes"]
     out["targets"] = targets
+    if cfg is not None:
+        out["noise"] = noise_settings(cfg)
+        out["calibration"] = calibration
     col, exp = counts["col"], counts["exp"]
     out["exp_col_ratio"] = exp / col if col else None
     return out
 
 
+def load_stats(saved: dict | None) -> dict:
+    """Committed stats (resume) merged into the current layout."""
+    stats = empty_stats()
+    for k, v in (saved or {}).items():
+        if k not in stats:
+            continue
+        if isinstance(v, dict) and isinstance(stats[k], dict):
+            stats[k].update(v)
+        else:
+            stats[k] = v
+    return stats
+
+
+def load_calibration(cfg: CollectConfig) -> dict | None:
+    """Apply the noise that ``cfg.calibration`` (a calibrate=1 file) chose; return its content."""
+    if not cfg.calibration:
+        return None
+    p = Path(cfg.calibration)
+    try:
+        cal = json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise SystemExit(f"calibration={cfg.calibration!r}: cannot read it ({type(e).__name__}); pass a file "
+                         "written by calibrate=1 or drop calibration=") from None
+    if not isinstance(cal, dict) or cal.get("kind") != CALIBRATION_KIND:
+        raise SystemExit(f"calibration={cfg.calibration!r} is not a calibrate=1 file; pass one or drop calibration=")
+    want = {"policy_sha256": policy_digest(cfg.policy), "scenario": cfg.scenario, "robot": cfg.robot,
+            "noise": cfg.noise, "max_steps": cfg.max_steps}
+    have = {k: cal.get(k) for k in want}
+    bad = [f"{k} ({have[k]!r} != {want[k]!r})" for k in want if have[k] != want[k]]
+    if bad:
+        raise SystemExit(f"calibration={cfg.calibration!r} was made for other settings (differs in: "
+                         f"{', '.join(bad)}); recalibrate with calibrate=1 or drop calibration=")
+    ch = cal["chosen"]
+    if cfg.noise == "sample":
+        cfg.noise_scale = float(ch["noise_scale"])
+    else:
+        cfg.noise_std = tuple(float(x) for x in ch["noise_std"])
+        if cfg.noise == "correlated":
+            cfg.noise_corr = float(ch["noise_corr"])
+    return cal
+
+
 def run(cfg: CollectConfig) -> dict:
-    """Collect (or resume) the dataset described by ``cfg``; return the final metadata."""
+    """Collect (or resume) the dataset described by ``cfg``; return the final metadata.
+
+    With ``cfg.calibrate`` it calibrates the noise level instead and returns that result."""
     check_config(cfg)
     resolve_policy(cfg)
     torch.set_num_threads(1)
+    if cfg.calibrate:
+        return run_calibration(cfg)
+    calibration = load_calibration(cfg)
     exp_target = int(round(cfg.total * cfg.exp_ratio))
     targets = {"exp": exp_target, "col": cfg.total - exp_target}
     cap = {"exp": targets["exp"] + cfg.max_steps if targets["exp"] else 0,
@@ -263,8 +500,7 @@ def run(cfg: CollectConfig) -> dict:
         except DatasetError as e:
             raise SystemExit(f"[collect] {e}") from None
         state = writer.state or {"segment": 0, "p_arm": cfg.p_arm if cfg.inject == "near_miss" else 0.0}
-        stats = writer.stats or empty_stats()
-        stats = {k: v for k, v in stats.items() if k in empty_stats()}
+        stats = load_stats(writer.stats)
         probe = cfg.probe or max(2 * cfg.segment, cfg.total // 10)
         bar = make_bar(cfg, writer.counts, targets)
         segments_run = 0
@@ -278,12 +514,14 @@ def run(cfg: CollectConfig) -> dict:
                         cfg.inject == "none" or state["p_arm"] >= 1.0):
                     raise SystemExit(
                         f"[collect] no collision in {stats['frames']} transitions (inject={cfg.inject}, "
-                        f"p_arm={state['p_arm']:.2f}): the {targets['col']}-row collision target cannot be "
-                        "reached; use inject=near_miss, raise near_range, or set exp_ratio=1.0")
+                        f"noise={cfg.noise}, p_arm={state['p_arm']:.2f}): the {targets['col']}-row collision "
+                        "target cannot be reached; raise the noise (calibrate=1 finds a level), use "
+                        "inject=near_miss, raise near_range, or set exp_ratio=1.0")
                 if targets["exp"] > 0 and counts["exp"] == 0 and stats["frames"] >= probe:
                     raise SystemExit(
                         f"[collect] no clean success in {stats['frames']} transitions: the policy "
-                        f"{cfg.policy!r} does not reach goals; check the checkpoint or use policy=expert")
+                        f"{cfg.policy!r} does not reach goals; check the checkpoint, lower the noise or use "
+                        "policy=expert")
                 if cfg.max_segments and segments_run >= cfg.max_segments:
                     break
                 seg = run_segment(cfg, writer, state, stats, targets, bar)
@@ -293,7 +531,8 @@ def run(cfg: CollectConfig) -> dict:
                                               targets["col"] - writer.pending["col"], seg["exp"], seg["col"])
                          if cfg.inject == "near_miss" else 0.0}
                 done = all(writer.pending[o] >= targets[o] for o in ("exp", "col"))
-                writer.commit(state=state, stats=summarize(stats, writer.pending, targets), complete=done)
+                writer.commit(state=state, stats=summarize(stats, writer.pending, targets, cfg, calibration),
+                              complete=done)
         finally:
             if bar is not None:
                 bar.close()
@@ -343,17 +582,22 @@ def run_segment(cfg, writer, state, stats, targets, bar) -> dict:
                 if ep.first_batch >= budget:
                     stats["dropped"]["late"] += 1
                     continue
-                stats["by_regime"].setdefault(regime, {o: 0 for o in OUTCOMES})[ep.outcome] += 1
                 o = ep.outcome
-                if o == "exp" and ep.regime >= 2:
+                stats["by_regime"].setdefault(regime, _zeros())[o] += 1
+                stats["rows_by_regime"].setdefault(regime, _zeros())[o] += len(ep)
+                if o == "exp" and ep.regime not in NATURAL_REGIMES:
                     stats["dropped"]["injected_success"] += 1
                     continue
                 if o in ("exp", "col") and writer.pending[o] >= targets[o]:
                     stats["dropped"]["surplus"] += 1
+                    stats["dropped"][f"surplus_{o}"] += 1
                     continue
                 before = writer.pending[o]
                 if writer.add(ep):
                     added[o] += len(ep)
+                    kind = stats["stored"]["natural" if ep.regime in NATURAL_REGIMES else "injected"]
+                    kind["episodes"][o] += 1
+                    kind["rows"][o] += len(ep)
                 if bar is not None and o != "timeout":
                     bar.update(max(0, min(writer.pending[o], targets[o]) - min(before, targets[o])))
             if bar is not None:
@@ -370,6 +614,143 @@ def run_segment(cfg, writer, state, stats, targets, bar) -> dict:
     return added
 
 
+# ------------------------------------------------------------------------------------------------
+# calibration of the noise level
+# ------------------------------------------------------------------------------------------------
+def measure_policy(cfg: CollectConfig, frames: int, seeds=None) -> dict:
+    """Run the data policy of ``cfg`` without injection on random tasks for ``frames`` env frames
+    (episodes started within them, run to their end, as a collection segment does); return its
+    success / collision / timeout rates and the collision share of success + collision rows."""
+    cfg = dataclasses.replace(cfg, inject="none")
+    collector = build_collector(cfg, 0, 0.0, seeds=seeds or calibration_seeds(cfg.seed, cfg.workers))
+    splitter = EpisodeSplitter()
+    fpb = cfg.workers * cfg.num_envs * cfg.frames_per_batch
+    budget = max(1, frames // fpb)
+    eps, rows, total = _zeros(), _zeros(), 0
+    t0 = time.time()
+    try:
+        for b, batch in enumerate(collector):
+            total += batch.numel()
+            for ep in splitter.add(batch):
+                if ep.first_batch < budget:
+                    eps[ep.outcome] += 1
+                    rows[ep.outcome] += len(ep)
+            if b + 1 >= budget and splitter.running_started_before(budget) == 0:
+                break
+    finally:
+        collector.shutdown()
+    res = outcome_rates(eps, rows)
+    res["frames"] = total
+    res["seconds"] = round(time.time() - t0, 1)
+    return res
+
+
+def calibrate_noise(measure, target: float, *, start: float = 1.0, points: int = 5, grow: float = 2.0,
+                    rel_tol: float = 0.1, budget_s: float = 0.0, log=print) -> dict:
+    """Find a noise factor ``f`` whose measured collision row share is near ``target``.
+
+    ``measure(f)`` returns a dict with ``"collision_row_share"`` (e.g. :func:`measure_policy` of the
+    config scaled by ``f``).  The search starts at ``start``, doubles (halves) ``f`` until the target
+    is bracketed, then interpolates linearly between the bracket ends (kept inside their middle 60%);
+    it stops after ``points`` points, once a point lies within ``rel_tol * target``, or (``budget_s``
+    > 0) before a point that would end after ``budget_s`` seconds at the mean time per point so far.
+    The point measured closest to the target is chosen.  Returns ``{"factor", "measured", "points"}``."""
+    if not 0.0 < target < 1.0:
+        raise ValueError(f"calibration target {target} must lie in (0, 1) (a collision share of rows, 0.1 for 9:1)")
+    if start <= 0 or points < 1 or grow <= 1:
+        raise ValueError(f"calibrate_noise needs start > 0, points >= 1 and grow > 1 (got {start}, {points}, {grow})")
+    tried: list[tuple[float, float, dict]] = []
+    f = float(start)
+    t0 = time.time()
+    for _ in range(points):
+        el = time.time() - t0
+        if tried and budget_s > 0 and el + el / len(tried) > budget_s:
+            log(f"[calibrate] stopping: another point would end after the {budget_s:.0f} s budget")
+            break
+        r = measure(f)
+        share = r.get("collision_row_share")
+        s = 1.0 if share is None else float(share)  # no success or collision row at all: far too noisy
+        tried.append((f, s, r))
+        log(f"[calibrate] factor {f:.4g}: collision row share {s:.4f} (target {target:.4f}), SR "
+            f"{_pct(r.get('success_rate'))} CR {_pct(r.get('collision_rate'))} TR {_pct(r.get('timeout_rate'))} "
+            f"over {r.get('episodes')} episodes")
+        if abs(s - target) <= rel_tol * target:
+            break
+        below = [(fx, sx) for fx, sx, _ in tried if sx < target]
+        above = [(fx, sx) for fx, sx, _ in tried if sx >= target]
+        if not above:
+            f = max(below)[0] * grow
+        elif not below:
+            f = min(above)[0] / grow
+        else:
+            (fa, sa), (fb, sb) = max(below), min(above)
+            if fa < fb:  # bracketed: interpolate, kept inside the bracket's middle 60%
+                t = (target - sa) / (sb - sa) if sb > sa else 0.5
+                f = fa + min(0.8, max(0.2, t)) * (fb - fa)
+            else:  # measurements out of order (noise): the target lies between them
+                f = 0.5 * (fa + fb)
+        if any(abs(f - fx) <= 1e-9 * max(1.0, fx) for fx, _, _ in tried):
+            break
+    best = min(tried, key=lambda x: (abs(x[1] - target), x[0]))
+    return {"factor": best[0], "measured": best[2],
+            "points": [{"factor": fx, "collision_row_share": sx, **{k: v for k, v in r.items()
+                                                                    if k != "collision_row_share"}}
+                       for fx, sx, r in tried]}
+
+
+def _rel(path: str) -> str:
+    """``path`` relative to the repository when inside it (portable files), else as is."""
+    try:
+        return str(Path(path).resolve().relative_to(ROOT))
+    except ValueError:
+        return path
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f}%"
+
+
+def run_calibration(cfg: CollectConfig) -> dict:
+    """``calibrate=1``: search the noise level, print it, write ``calib_out``; collect nothing."""
+    target = 1.0 - cfg.exp_ratio
+    out = Path(cfg.calib_out or ROOT / "results" / "datasets" / f"calibration_{policy_name(cfg.policy)}.json")
+    seeds = calibration_seeds(cfg.seed, cfg.workers)
+    print(f"[calibrate] {policy_name(cfg.policy)} with noise={cfg.noise} on random {cfg.scenario} tasks "
+          f"(seeds {seeds}), {cfg.calib_frames} frames per point, at most {cfg.calib_points} points, "
+          f"target collision row share {target:.3f}")
+    t0 = time.time()
+    res = calibrate_noise(lambda f: measure_policy(with_noise_factor(cfg, f), cfg.calib_frames, seeds),
+                          target, points=cfg.calib_points, budget_s=cfg.calib_budget_s, rel_tol=cfg.calib_tol)
+    wall = time.time() - t0
+    chosen_cfg = with_noise_factor(cfg, res["factor"])
+    for p in res["points"]:
+        p.update(noise_settings(with_noise_factor(cfg, p["factor"])))
+    m = res["measured"]
+    result = {
+        "kind": CALIBRATION_KIND, "policy": _rel(cfg.policy), "policy_name": policy_name(cfg.policy),
+        "policy_sha256": policy_digest(cfg.policy), "scenario": cfg.scenario, "robot": cfg.robot,
+        "max_steps": cfg.max_steps, "noise": cfg.noise, "target_collision_row_share": target,
+        "tasks": f"NavEnv random tasks of {cfg.scenario} (tasks=None); no evaluation or validation task",
+        "seeds": {"seed": cfg.seed, "entropy": [cfg.seed, *CALIB_SEED_TAG], "env_policy_per_worker": seeds},
+        "frames_per_point": cfg.calib_frames, "rel_tol": cfg.calib_tol, "num_envs": cfg.num_envs,
+        "workers": cfg.workers,
+        "start": noise_settings(cfg), "chosen": noise_settings(chosen_cfg), "factor": res["factor"],
+        "measured": m, "points": res["points"], "wall_s": round(wall, 1),
+        "command": "python recipes/collect.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        if Path(sys.argv[0]).name == "collect.py" else None,
+        "versions": library_versions(),
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    arg = (f"noise_scale={chosen_cfg.noise_scale:.4g}" if cfg.noise == "sample"
+           else "noise_std=" + ",".join(f"{s:.4g}" for s in chosen_cfg.noise_std))
+    print(f"[calibrate] chosen {arg}: SR {_pct(m['success_rate'])} CR {_pct(m['collision_rate'])} "
+          f"TR {_pct(m['timeout_rate'])} over {m['episodes']} episodes, collision row share "
+          f"{m['collision_row_share']:.4f} (target {target:.3f}); {len(res['points'])} points in {wall:.0f} s "
+          f"-> {out}")
+    return result
+
+
 def make_bar(cfg, counts, targets):
     if not cfg.progress:
         return None
@@ -383,14 +764,14 @@ def make_bar(cfg, counts, targets):
 def print_summary(cfg, meta) -> None:
     c, st = meta["counts"], meta["stats"]
     t = st.get("targets", {})
-    rate = st.get("demonstrator_success_rate")
+    own = st.get("data_policy") or {}
     print(f"[collect] {cfg.out}: D_exp {c['exp']} rows / {meta['episodes']['exp']} episodes "
           f"(target {t.get('exp')}), D_col {c['col']} rows / {meta['episodes']['col']} episodes "
           f"(target {t.get('col')}), timeouts {c['timeout']} rows / {meta['episodes']['timeout']} episodes")
     ratio = st.get("exp_col_ratio")
     print(f"[collect] success:collision rows = {ratio:.2f}:1" if ratio else "[collect] no collision rows",
-          f"| demonstrator (clean episodes) success rate "
-          f"{'n/a' if rate is None else f'{100 * rate:.1f}%'} over {st.get('demonstrator_episodes')} episodes",
+          f"| data policy's own episodes: SR {_pct(own.get('success_rate'))} CR {_pct(own.get('collision_rate'))} "
+          f"TR {_pct(own.get('timeout_rate'))} over {own.get('episodes')}",
           f"| {st.get('frames')} env frames in {st.get('seconds', 0):.0f} s "
           f"({st.get('frames', 0) / max(st.get('seconds', 0), 1e-9):.0f} frames/s)",
           f"| dropped {st.get('dropped')}", f"| complete={meta['complete']}")
@@ -404,4 +785,3 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
-

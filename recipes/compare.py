@@ -111,9 +111,12 @@ DEFAULTS: dict = {
     "methods": ["bc", "iql_dm", "iql_so", "iql_ca"],
     "seeds": [0],
     "robot": "turtlebot",
+    # inject / noise*: as recipes/collect.py's defaults (the data policy's own episodes, sampled at the
+    # calibrated noise level); the demo preset sets inject: near_miss, noise: none (the clean expert)
     "collect": {"scenario": "SEnv1", "total": 4000, "exp_ratio": 0.9, "policy": "auto", "seed": 0,
                 "workers": 1, "num_envs": 8, "frames_per_batch": 25, "segment": 2000, "p_arm": 0.2,
-                "progress": True},
+                "inject": "none", "noise": "sample", "noise_scale": 0.424, "noise_std": [0.05, 0.3],
+                "noise_corr": 0.8, "progress": True},
     "train": {"steps": 300, "steps_per_epoch": 100, "checkpoint_every": 1, "log_every": 100,
               "batch_size": 256, "ratio": 0.015, "temperature": 1.0, "reward_scale": 1.0,
               "crash_oversample": 1, "hidden": [256, 256], "num_threads": 1,
@@ -272,7 +275,10 @@ def stage_data(cfg: dict) -> tuple[str, dict]:
                                      exp_ratio=float(c["exp_ratio"]), seed=int(c["seed"]),
                                      workers=int(c["workers"]), num_envs=int(c["num_envs"]),
                                      frames_per_batch=int(c["frames_per_batch"]), segment=int(c["segment"]),
-                                     p_arm=float(c["p_arm"]), progress=bool(c["progress"]))
+                                     p_arm=float(c["p_arm"]), inject=str(c["inject"]), noise=str(c["noise"]),
+                                     noise_scale=float(c["noise_scale"]),
+                                     noise_std=tuple(float(x) for x in c["noise_std"]),
+                                     noise_corr=float(c["noise_corr"]), progress=bool(c["progress"]))
         collect.run(ccfg)
     if not (Path(path) / "metadata.json").is_file():
         raise SystemExit(f"dataset={path}: no metadata.json there, so not a dataset folder of recipes/collect.py; "

@@ -27,9 +27,10 @@ collect = importlib.util.module_from_spec(_spec)
 sys.modules["collect_recipe"] = collect
 _spec.loader.exec_module(collect)
 
-# small: batches of 4 envs x 25 steps, segments of 300 frames, 800 target rows (720 : 80)
-SMALL = ["policy=expert", "total=800", "num_envs=4", "frames_per_batch=25", "segment=300", "seed=3",
-         "progress=false"]
+# small: batches of 4 envs x 25 steps, segments of 300 frames, 800 target rows (720 : 80); the clean
+# PlannerExpert with near-miss injection (the collection before issue 12, now explicit settings)
+SMALL = ["policy=expert", "inject=near_miss", "noise=none", "total=800", "num_envs=4", "frames_per_batch=25",
+         "segment=300", "seed=3", "progress=false"]
 
 
 def _cfg(out, *extra):
@@ -270,3 +271,142 @@ def test_injector_off_frozen_and_deterministic():
     assert (a[0, :, 0] >= 0.6 * V_MAX - 1e-6).all() and (a[0, :, 1].abs() >= 0.1 * W_MAX - 1e-6).all()
     with pytest.raises(KeyError, match="InitTracker"):
         off(TensorDict({"observation": torch.ones(1, 40)}, [1]))
+
+
+# ------------------------------------------------------------------------------------------------
+# the paper's way (issue 12): a stochastic data policy, its own episodes split by outcome, no injection
+# ------------------------------------------------------------------------------------------------
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+
+from fanav_trl.learn.models import load_actor  # noqa: E402
+
+DEMO = ROOT / "results" / "demonstrator" / "demonstrator.pt"
+# the committed demonstrator, sampled at the default (calibrated) noise level, no injection: 1500 rows
+NATURAL = ["policy=demonstrator", f"demonstrator={DEMO}", "total=1500", "num_envs=4", "frames_per_batch=25",
+           "segment=600", "seed=5", "progress=false"]
+
+
+def _mean_action(obs, chunk=4):
+    """The demonstrator's deterministic action, in batches of the collection's 4 envs (a matmul's
+    rounding depends on the batch size: one batch of all rows differs by up to ~1e-6)."""
+    actor = load_actor(DEMO)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        return torch.cat([actor(TensorDict({"observation": o}, [o.shape[0]]))["action"] for o in obs.split(chunk)])
+
+
+@pytest.fixture(scope="module")
+def natural_run():
+    base = _private_dir()
+    out = base / "ds"
+    cfg = collect.parse_cli([f"out={out}", *NATURAL])
+    assert (cfg.inject, cfg.noise, cfg.noise_scale) == ("none", "sample", collect.CollectConfig().noise_scale)
+    meta = collect.run(cfg)
+    yield out, meta
+    shutil.rmtree(base, ignore_errors=True)
+
+
+def test_natural_collection_stores_the_sampled_actions_and_own_collisions(natural_run):
+    out, meta = natural_run
+    ds = load_dataset(out)
+    check_dataset(ds)
+    assert meta["complete"] and meta["config"]["inject"] == "none" and meta["config"]["noise"] == "sample"
+    t = meta["stats"]["targets"]
+    assert t == {"exp": 1350, "col": 150}
+    for o in ("exp", "col"):
+        assert t[o] <= ds.counts[o] < t[o] + 200
+    # no injection anywhere: every row is the data policy's own, regime 0 (clean)
+    for o in OUTCOMES:
+        td = ds.data[o]
+        assert not td["injected"].any() and (td["regime"] == 0).all()
+    # every D_col episode ends in the policy's own collision
+    col = ds.data["col"]
+    for sl in episode_slices(col):
+        e = col[sl]
+        assert e["next", "collision"][-1].item() and not e["next", "collision"][:-1].any()
+        assert e["next", "terminated"][-1].item() and not e["injected"].any()
+    # the stored action is the executed one: the next observation carries the applied (v, w) command
+    # (obs[38] = v / v_max, obs[39] = w / w_max; zeroed after a collision)
+    for o in ("exp", "col"):
+        td = ds.data[o]
+        ok = ~td["next", "collision"].reshape(-1)
+        applied = td["next", "observation"][ok][:, 38:40] * torch.tensor([V_MAX, W_MAX])
+        assert (applied - td["action"][ok]).abs().max().item() < 1e-5
+    # ... and it is a sample, not the mean action: recompute the demonstrator's mean on the stored states
+    exp = ds.data["exp"]
+    diff = (exp["action"] - _mean_action(exp["observation"])).abs().amax(-1)
+    frac = (diff > 1e-4).float().mean().item()
+    print(f"D_exp: {exp.shape[0]} rows, |action - mean| > 1e-4 on {100 * frac:.1f}%, median "
+          f"{diff.median().item():.4f}, mean {diff.mean().item():.4f}")
+    assert frac > 0.8 and diff.median().item() > 1e-3
+    # metadata: stored counts all natural, own rates over every episode run (dropped ones included)
+    st = meta["stats"]
+    nat, inj = st["stored"]["natural"], st["stored"]["injected"]
+    assert nat["rows"] == meta["counts"] and nat["episodes"] == meta["episodes"]
+    assert sum(inj["rows"].values()) == 0 and sum(inj["episodes"].values()) == 0
+    own = st["data_policy"]
+    clean = st["by_regime"]["clean"]
+    assert own["episodes"] == sum(clean.values()) == sum(meta["episodes"].values()) + st["dropped"]["surplus"] + \
+        meta["dropped"]["timeout"]
+    assert st["dropped"]["surplus"] == st["dropped"]["surplus_exp"] + st["dropped"]["surplus_col"]
+    assert own["success_rate"] + own["collision_rate"] + own["timeout_rate"] == pytest.approx(1.0)
+    assert own["collision_rate"] == clean["col"] / own["episodes"]
+    rows = st["rows_by_regime"]["clean"]
+    assert own["collision_row_share"] == pytest.approx(rows["col"] / (rows["col"] + rows["exp"]))
+    assert sum(st["by_regime"][r][o] for r in ("armed", "noise", "goal", "frozen") for o in OUTCOMES) == 0
+    assert st["noise"] == {"noise": "sample", "noise_scale": collect.CollectConfig().noise_scale,
+                           "demo_burst_prob": 0.0}
+    assert st["calibration"] is None and st["demonstrator_success_rate"] == own["success_rate"]
+
+
+def test_zero_noise_stores_the_mean_action(tmp_path):
+    # noise_scale=0: the TanhNormal "sample" is its mean; exp_ratio=1.0 needs no collision
+    meta = collect.run(collect.parse_cli([f"out={tmp_path / 'ds'}", *NATURAL, "total=300", "exp_ratio=1.0",
+                                          "noise_scale=0"]))
+    exp = load_dataset(tmp_path / "ds").data["exp"]
+    assert exp.shape[0] >= 300 and meta["stats"]["noise"]["noise_scale"] == 0.0
+    assert (exp["action"] - _mean_action(exp["observation"])).abs().max().item() < 1e-6
+    # a collision side with a target of 0 is full from the start: its episodes are dropped and counted
+    st = meta["stats"]
+    assert st["dropped"]["surplus_col"] == st["by_regime"]["clean"]["col"] and meta["counts"]["col"] == 0
+
+
+def test_compare_defaults_match_the_recipe():
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import compare
+
+    d, c = compare.DEFAULTS["collect"], collect.CollectConfig()
+    assert (d["inject"], d["noise"], d["noise_scale"], tuple(d["noise_std"]), d["noise_corr"]) == \
+        (c.inject, c.noise, c.noise_scale, c.noise_std, c.noise_corr)
+    demo = compare.load_config(["budget=demo"])["collect"]
+    assert (demo["policy"], demo["inject"], demo["noise"]) == ("expert", "near_miss", "none")
+
+
+def test_bad_noise_and_policy_settings():
+    def refuse(args, match):
+        with pytest.raises(SystemExit, match=match) as ei:
+            cfg = collect.parse_cli(args)
+            collect.check_config(cfg)
+            collect.resolve_policy(cfg)
+        assert "\n" not in str(ei.value)
+
+    refuse(["noise=pink"], r"noise='pink' is not a noise kind: use one of none\|gaussian\|correlated\|sample")
+    refuse(["noise_scale=-0.1"], r"noise_scale=-0.1 must be >= 0")
+    refuse(["noise=gaussian", "noise_std=-0.1,0.2"], r"noise_std=-0.1,0.2 must be >= 0")
+    refuse(["noise=gaussian", "noise_std=0.1"], r"give two stds")
+    refuse(["noise=correlated", "noise_corr=1.5"], r"noise=correlated needs an AR\(1\) coefficient in \(0, 1\)")
+    refuse(["policy=nope.pt"], r"policy='nope.pt' is not a data policy: use auto, expert, demonstrator")
+    refuse(["policy=demonstrator", "demonstrator=missing.pt"], r"policy=demonstrator: no checkpoint")
+    refuse([f"policy={ROOT / 'README.md'}"], r"is not a loadable actor checkpoint")
+    refuse(["policy=expert", "noise=sample"], r"noise=sample draws from an actor's action distribution")
+    refuse(["calibrate=1", "exp_ratio=1.0"], r"collision row share 1 - exp_ratio = 0, which must lie in \(0, 1\)")
+    refuse(["calibrate=1", "noise=none"], r"calibrate=1 scales the configured noise level")
+    refuse(["calibrate=1", "noise_scale=0"], r"calibrate=1 scales the configured noise level")
+
+
+def test_cli_errors_are_one_line_without_traceback(tmp_path):
+    for args in (["calibrate=1", "exp_ratio=1"], ["noise_scale=-1"], ["policy=bogus"], ["noise=brown"]):
+        res = subprocess.run([sys.executable, str(ROOT / "recipes" / "collect.py"), f"out={tmp_path / 'x'}", *args],
+                             cwd=ROOT, capture_output=True, text=True, timeout=120)
+        err = [ln for ln in res.stderr.splitlines() if ln.strip() and not ln.startswith("pybullet build time")]
+        assert res.returncode != 0 and len(err) == 1 and "Traceback" not in res.stderr, (args, res.stderr)
+    assert not (tmp_path / "x").exists()

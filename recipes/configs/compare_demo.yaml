@@ -8,6 +8,8 @@ collect:
   policy: expert        # reproducible from a clean clone (no demonstrator checkpoint needed)
   num_envs: 8
   segment: 1600
+  inject: near_miss     # the clean PlannerExpert never collides: D_col comes from near-miss branches
+  noise: none           # its clean (deterministic) actions, as before issue 12
   p_arm: 0.5            # start with more near-miss branches: the 10% collision rows come in fewer segments
 train:
   steps: 300
