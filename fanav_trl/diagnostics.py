@@ -11,7 +11,7 @@ runs them on a folder of runs and writes the report):
   ``(sum w)^2 / (n sum w^2)`` (the definition of :func:`fanav_trl.learn.training.diagnostics`):
   1 = uniform weights, i.e. behaviour cloning of D_exp;
 * :func:`nearest_neighbours` / :func:`neighbour_spread` -- the std of A among the k nearest D_exp
-  states (observation space, ``scipy.spatial.cKDTree``) next to its global std: A can only move the
+  states (observation space, exact brute force) next to its global std: A can only move the
   actor where it differs between similar states;
 * :func:`action_contrast` -- min Q over a grid of actions around the data action, at near-obstacle
   states (:func:`near_obstacle`): does the critic prefer another action there, and by how much?
@@ -287,17 +287,23 @@ def ess(weights: Tensorish) -> float:
 def nearest_neighbours(obs: Tensorish, k: int = 10, sample: int | None = 1000, seed: int = 0):
     """``(rows, idx, dist)``: for ``sample`` random rows of ``obs`` (all rows if ``None`` or more), the
     indices ``idx [S, k]`` and Euclidean distances ``dist [S, k]`` of their k nearest rows of ``obs``
-    (the row itself included, at distance 0), by ``scipy.spatial.cKDTree``."""
-    from scipy.spatial import cKDTree
-
-    x = np.asarray(obs.detach().cpu() if isinstance(obs, torch.Tensor) else obs, dtype=np.float64)
+    (the row itself included, at distance 0), by exact brute force (``torch.cdist`` in chunks; not
+    scipy's cKDTree, which crashes in processes that flush denormals to zero, as the recipes do)."""
+    x = torch.as_tensor(np.asarray(obs.detach().cpu() if isinstance(obs, torch.Tensor) else obs, dtype=np.float64))
     n = x.shape[0]
     if not 1 <= int(k) <= n:
         raise ValueError(f"k={k} must be in 1..{n} (the number of states)")
     rng = np.random.default_rng(seed)
     rows = np.arange(n) if sample is None or int(sample) >= n else np.sort(rng.choice(n, int(sample), replace=False))
-    dist, idx = cKDTree(x).query(x[rows], k=int(k))
-    return rows, np.asarray(idx).reshape(len(rows), int(k)), np.asarray(dist).reshape(len(rows), int(k))
+    dist, idx = [], []
+    for lo in range(0, len(rows), 256):
+        q = x[torch.as_tensor(rows[lo:lo + 256])]
+        d2 = ((q * q).sum(1, keepdim=True) - 2 * q @ x.T + (x * x).sum(1)[None]).clamp_min(0.0)
+        d2[torch.arange(len(q)), torch.as_tensor(rows[lo:lo + 256])] = -1.0  # the row itself comes first
+        val, ind = torch.topk(d2, int(k), dim=1, largest=False)
+        dist.append(val.clamp_min(0.0).sqrt())
+        idx.append(ind)
+    return rows, torch.cat(idx).numpy(), torch.cat(dist).numpy()
 
 
 @dataclass

@@ -39,7 +39,6 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
-from scipy.spatial import cKDTree
 
 from fanav_trl.sim.scenario import Scenario, ScenarioError, Task
 
@@ -129,7 +128,6 @@ class RoomGeometry:
         self.min_gap = float(between.min()) if between.size else math.inf
         self._edges = self._build_edges()
         self.surface = self._surface_points(0.02)
-        self._tree = None
 
     def _surface_points(self, spacing: float) -> np.ndarray:
         """Points every ``spacing`` m on the obstacles' outlines that lie on the union's surface."""
@@ -140,36 +138,29 @@ class RoomGeometry:
             pts[:, 1] < sc.height + 1e-6)
         return pts[inside]
 
-    def passage_width(self, pts: np.ndarray, k: int = 256) -> np.ndarray:
+    def passage_width(self, pts: np.ndarray) -> np.ndarray:
         """Width (m) of the passage each point ``pts[j]`` lies in, ``inf`` where it is in none.
 
-        The other side's nearest point is looked for among the ``k`` surface points nearest to
-        ``pts[j]`` (a KD-tree query), and among all of them where none of those is on the other side.
+        Brute force over the surface points, 64 query points at a time (no KD-tree: scipy's cKDTree
+        crashes in processes that flush denormals to zero, as our training recipes do).
         """
         pts = np.asarray(pts, float).reshape(-1, 2)
-        if self._tree is None:
-            self._tree = cKDTree(self.surface)
-        surf = self.surface
-        k = min(k, len(surf))
-        d, idx = self._tree.query(pts, k=k)
-        d, idx = d.reshape(len(pts), k), idx.reshape(len(pts), k)
         out = np.full(len(pts), np.inf)
-        for j in range(len(pts)):
-            v = surf[idx[j]] - pts[j]
-            dj = d[j]
-            u1 = v[0] / max(dj[0], 1e-12)
-            dot = v @ u1
-            other = dot <= 0.0
-            if not other.any():  # the other side lies beyond the k nearest points: look at all of them
-                v = surf - pts[j]
-                dj = np.hypot(v[:, 0], v[:, 1])
-                dot = v @ u1
-                other = dot <= 0.0
-                if not other.any():
-                    continue
-            i2 = int(np.flatnonzero(other)[np.argmin(dj[other])])
-            if dot[i2] / max(dj[i2], 1e-12) <= _COS_BETWEEN:
-                out[j] = d[j, 0] + dj[i2]
+        surf = self.surface
+        for lo in range(0, len(pts), 64):
+            p = pts[lo:lo + 64]
+            rows = np.arange(len(p))
+            v = surf[None, :, :] - p[:, None, :]  # (k, m, 2)
+            d = np.hypot(v[..., 0], v[..., 1])
+            i1 = d.argmin(axis=1)
+            d1 = d[rows, i1]
+            u1 = v[rows, i1] / np.maximum(d1, 1e-12)[:, None]
+            dot = np.einsum("kmj,kj->km", v, u1)
+            d2 = np.where(dot <= 0.0, d, np.inf)  # the nearest point on the other side of p
+            i2 = d2.argmin(axis=1)
+            d2 = d2[rows, i2]
+            between = np.isfinite(d2) & (dot[rows, i2] / np.maximum(d2, 1e-12) <= _COS_BETWEEN)
+            out[lo:lo + 64] = np.where(between, d1 + d2, np.inf)
         return out
 
     def narrow_gaps(self, below: float) -> list[tuple[str, str, float]]:
