@@ -333,8 +333,9 @@ def mean_entropy(actor, buffer, n: int = 4096) -> float:
 
 # -- evaluation ------------------------------------------------------------------------------------
 def rates(ep) -> dict:
-    return {m: 100.0 * float(ep[k].float().mean()) for m, k in (("SR", "success"), ("CR", "collision"),
-                                                                ("TR", "timeout"))}
+    """SR / CR / TR in % of the episodes of an evaluator episode TensorDict (exact counts / n)."""
+    return {m: 100.0 * int(ep[k].sum()) / ep[k].numel() for m, k in (("SR", "success"), ("CR", "collision"),
+                                                                     ("TR", "timeout"))}
 
 
 class Evaluation:
@@ -388,6 +389,7 @@ def atomic_write(path: Path, write) -> None:
         write(tmp)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -406,7 +408,7 @@ def write_curve(path: Path, history: list[dict]) -> None:
     atomic_write(path, w)
 
 
-def plot_curve(path: Path, history: list[dict], title: str) -> None:
+def plot_curve(path: Path, history: list[dict], title: str, utd: float) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -422,6 +424,10 @@ def plot_curve(path: Path, history: list[dict], title: str) -> None:
     if best:
         b = best[-1]
         ax.plot([b["frames"] / 1000.0], [b["val_SR"]], "*", ms=16, color="k", label=f"kept: {b['val_SR']:.0f}% SR")
+    trained = [r for r in history if r["actor_updates"] > 0]
+    if trained:  # actor frozen until its first update: warm-up collection and critic warm-up
+        start = (trained[0]["frames"] - trained[0]["actor_updates"] / utd) / 1000.0
+        ax.axvspan(f[0], start, color="0.92", zorder=0, label="actor frozen (critic warm-up)")
     ax.axhline(90, color="gray", lw=0.8, ls=":")
     ax.axhline(10, color="gray", lw=0.8, ls=":")
     ax.set_ylabel("% of episodes")
@@ -546,6 +552,10 @@ class Trainer:
         self.eval_index, self.credit, self.wall_prev = c["eval_index"], c["credit"], c["wall_s"]
         self.next_eval = c["next_eval"]
         self.history, self.best = list(st["history"]), st["best"]
+        for row in self.history + ([self.best["val"], self.best["stoch"]] if self.best else []):
+            for k, v in row.items():  # rates written by an earlier version as float32 means (93.99999976)
+                if k[-2:] in ("SR", "CR", "TR") and isinstance(v, float) and math.isfinite(v):
+                    row[k] = round(v, 6)
         torch.set_rng_state(st["rng"]["torch"])
         self.env.sim._rng.bit_generator.state = json.loads(st["rng"]["env"])
         self.no_update_until = self.frames + self.cfg.warmup_frames  # the buffer is refilled first
@@ -647,10 +657,12 @@ class Trainer:
                     "val": self.best["val"], "stoch": self.best["stoch"]}
             best_actor = make_actor(**{k: v for k, v in self.actor.fanav_config.items() if k != "metadata"})
             best_actor.load_state_dict(self.best["state_dict"])
-            save_actor(best_actor, self.out / "best_actor.pt", metadata=meta)
-            save_actor(best_actor, self.res / "rl_policy.pt", metadata=meta)
+            for p in (self.out / "best_actor.pt", self.res / "rl_policy.pt"):
+                save_actor(best_actor, p, metadata=meta)
+                for q in (p, p.with_suffix(".json")):
+                    os.chmod(q, 0o644)  # save_actor's temp files are 0600
         plot_curve(self.res / "curve.png", self.history,
-                   f"SAC data policy in {cfg.scenario} (warm start from {Path(cfg.demonstrator).name})")
+                   f"SAC data policy in {cfg.scenario} (warm start from {Path(cfg.demonstrator).name})", cfg.utd)
         wall = self.wall_prev + (time.time() - self.t_start)
         b = self.best
         summary = {

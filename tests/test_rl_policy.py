@@ -60,6 +60,8 @@ def test_tiny_run_writes_outputs_and_counts(tiny_run):
     for p in ("rl_policy.pt", "rl_policy.json", "curve.csv", "curve.png", "summary.json", "config.yaml"):
         assert (res / p).is_file(), p
     assert (res / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for p in ("rl_policy.pt", "rl_policy.json", "summary.json", "curve.csv"):
+        assert (res / p).stat().st_mode & 0o777 == 0o644, p  # readable by others, not mkstemp's 0600
     assert summary["frames"] == 400 and summary["updates"] == 175 and summary["actor_updates"] == 155
     assert summary["finished"] is True and summary["evals"] == 3 and summary["wall_s"] > 0
     lines = (out / "log.txt").read_text().splitlines()
