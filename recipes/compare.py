@@ -568,6 +568,22 @@ def write_paired(folder: Path, rows: list[dict], rooms: list[str], note: str) ->
     return md
 
 
+def rooms_line(evals) -> str:
+    """Which room files the table's columns are (name, file, sha256 prefix), for its caption."""
+    from fanav_trl.sim.scenario import ScenarioError, load_scenario
+
+    parts = []
+    for room in next(iter(evals.values()))[0].episodes:
+        try:
+            path = Path(load_scenario(room, check_tasks=False).path).resolve()
+        except ScenarioError:  # given by a path whose room has another name
+            parts.append(room)
+            continue
+        shown = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
+        parts.append(f"{room} = `{shown}` (sha256 {hashlib.sha256(path.read_bytes()).hexdigest()[:12]})")
+    return "Rooms: " + ", ".join(parts) + "."
+
+
 def side_by_side(ours: dict, paper_path: Path) -> tuple[dict, str]:
     """Our rows with the paper's Table III rows interleaved (``<method> (paper)``)."""
     if not paper_path.is_file():
@@ -701,7 +717,7 @@ def run_compare(cfg: dict, argv: list[str]) -> dict:
         f"({dataset}), {cfg['train']['steps']} updates, seeds {cfg['seeds']}, {shape}; {sel_line}. "
         f"Wall time {timings['total_s']:.0f} s (data {timings['data_s']:.0f}, train {timings['train_s']:.0f}, "
         f"selection {timings['select_s']:.0f}, evaluation {timings['eval_s']:.0f}).",
-        md_ours, md_both + "\n\n" + paper_note, md_ci, md_paired, bc_line,
+        rooms_line(evals), md_ours, md_both + "\n\n" + paper_note, md_ci, md_paired, bc_line,
         f"![Fig. 5]({fig.name})" if fig else "", f"Command: `{(folder / 'command.txt').read_text().strip()}`")
         if x)
     (folder / "table.md").write_text(text + "\n")

@@ -65,6 +65,10 @@ def test_compare_micro_budget_writes_table_iii_shaped_files(tmp_path, dataset):
             # 1 seed x 1 trial x 2 tasks: every per-room rate is 0, 50 or 100 %
             if room != "Overall":
                 assert all(float(per[k][f"{room}_mean"]) in (0.0, 50.0, 100.0) for k in per)
+    # the caption names the room files the columns are
+    import hashlib
+    digest = hashlib.sha256((compare.ROOT / "envs" / "SEnv3.yaml").read_bytes()).hexdigest()[:12]
+    assert f"SEnv3 = `envs/SEnv3.yaml` (sha256 {digest})" in (out / "table.md").read_text()
     # the paper's rows sit beside ours
     paper = [r["method"] for r in csv.DictReader(open(out / "table_with_paper.csv"))]
     assert paper[:6] == ["BC (ours)"] * 3 + ["BC (paper)"] * 3
