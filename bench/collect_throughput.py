@@ -61,7 +61,8 @@ def main(argv=None) -> int:
         else:
             rest.append(a)
     torch.set_num_threads(1)
-    base = collect.parse_cli(["policy=expert", "num_envs=8", "frames_per_batch=25", "p_arm=0.2", *rest])
+    base = collect.parse_cli(["policy=expert", "noise=none", "inject=near_miss", "num_envs=8", "frames_per_batch=25",
+                              "p_arm=0.2", *rest])
     collect.resolve_policy(base)
     print(f"cpu cores visible: {os.cpu_count()}, policy={base.policy}, {base.num_envs} envs per worker, "
           f"{base.frames_per_batch} steps per env per batch, {opts['batches']} timed batches")
