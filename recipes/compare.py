@@ -86,6 +86,7 @@ from fanav_trl.evaluate import (  # noqa: E402
     write_table,
 )
 from fanav_trl.learn.fused import retain_freed_memory  # noqa: E402
+from fanav_trl.learn.methods import METHODS  # noqa: E402
 from fanav_trl.stats import (  # noqa: E402
     overall_paired_difference,
     overall_rate_interval,
@@ -95,7 +96,7 @@ from fanav_trl.stats import (  # noqa: E402
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 PAPER_TABLE = ROOT / "results" / "paper" / "table3.csv"
-METHOD_NAMES = {"bc": "BC", "iql_dm": "IQL-DM", "iql_so": "IQL-SO", "iql_ca": "IQL-CA"}
+METHOD_NAMES = {m: spec.display for m, spec in METHODS.items()}  # the names in tables and figures
 METRICS = ("SR", "CR", "TR")
 
 # Every setting and its default; a preset file overrides some, the command line any.

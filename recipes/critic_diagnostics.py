@@ -286,7 +286,7 @@ def checkpoint_report(runs: dict[str, list[Path]], o: dict, fig_path: Path | Non
               f"±{o['dw']} rad/s at D_exp states with a LiDAR sector below {o['near'] * 5:.2f} m."]
 
     # policy distance
-    ref = next((lab for lab, ms in models.items() if ms[0].method == "bc"), None)
+    ref = next((lab for lab, ms in models.items() if not ms[0].has_critic), None)  # the BC runs
     if ref is None:
         lines += ["", "No BC runs: policy distances skipped."]
     else:

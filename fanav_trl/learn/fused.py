@@ -78,6 +78,7 @@ import torch
 from torch import Tensor
 
 from fanav_trl.keys import ACTION, OBSERVATION
+from fanav_trl.learn.methods import METHODS
 
 __all__ = [
     "PRECISIONS",
@@ -490,13 +491,16 @@ class StackedSampler:
 def run_ratios(cfg, n_exp: int, n_col: int) -> tuple[float | None, float | None]:
     """(critic-batch, actor-batch) collision shares of a TrainConfig, as the reference ``_Run`` samples."""
     natural = n_col / (n_exp + n_col) if n_exp + n_col else 0.0
-    if cfg.method == "bc":
-        return None, 0.0
-    crit = {"iql_ca": cfg.ratio, "iql_so": 0.0, "iql_dm": "natural"}[cfg.method]
+    spec = METHODS[cfg.method]
+    act = spec.actor_ratio()
+    act = natural if act == "natural" else float(act)
+    if not spec.has_critic:
+        return None, act
+    crit = spec.critic_ratio(cfg.ratio)
     crit = natural if crit == "natural" else float(crit)
     if cfg.actor_batch == "shared":
         return crit, None
-    return crit, (natural if cfg.method == "iql_dm" else 0.0)
+    return crit, act
 
 
 # ------------------------------------------------------------------------------------------ update
@@ -587,7 +591,8 @@ class StackedIQL:
     def from_runs(cls, runs, *, precision: str | None = None, compile: bool | None = None) -> StackedIQL:
         """An engine over the networks of training ``_Run`` objects (same sizes and hyperparameters)."""
         cfg = runs[0].cfg
-        crit = [r.cfg.method != "bc" for r in runs]
+        specs = [METHODS[r.cfg.method] for r in runs]
+        crit = [sp.has_critic for sp in specs]
         if len(set(crit)) > 1:
             raise ValueError(
                 "BC and IQL runs cannot share a stack (BC has no critics); stack them separately"
@@ -603,7 +608,7 @@ class StackedIQL:
         return cls(
             [_flat(r.loss.actor_network_params) for r in runs],
             **kw,
-            mask_by_exp=[r.cfg.method == "iql_ca" for r in runs],
+            mask_by_exp=[sp.actor_mask == "exp" for sp in specs],
             **ext,
             gamma=cfg.gamma,
             expectile=cfg.expectile,

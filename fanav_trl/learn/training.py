@@ -49,17 +49,18 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
-from torchrl.objectives import IQLLoss, SoftUpdate
+from torchrl.objectives import SoftUpdate
 
 from fanav_trl.keys import ACTION, EPISODE, IS_EXP, OBSERVATION, STEP
 from fanav_trl.learn.buffers import RatioReplayBuffer
 from fanav_trl.learn.fused import PRECISIONS, FusedData, StackedIQL, StackedSampler, check_precision
-from fanav_trl.learn.losses import BCLoss, FailureAwareIQLLoss
+from fanav_trl.learn.methods import METHODS, MethodSpec
 from fanav_trl.learn.models import _atomic_write, make_actor, make_qvalue, make_value, save_actor
 
-__all__ = ["METHODS", "TrainConfig", "TrainResult", "train", "train_seeds", "train_stack", "RESUME_NEUTRAL"]
+__all__ = [
+    "METHODS", "MethodSpec", "TrainConfig", "TrainResult", "train", "train_seeds", "train_stack", "RESUME_NEUTRAL"
+]
 
-METHODS = ("iql_ca", "iql_so", "iql_dm", "bc")
 CKPT_FORMAT = "fanav_trl.train_checkpoint/1"
 # config fields that may change between a run and its resumption
 RESUME_NEUTRAL = frozenset(
@@ -88,7 +89,7 @@ class TrainConfig:
     temperature beta of the advantage weights ``exp(beta * A)`` (clamped at 100).
     """
 
-    method: str = "iql_ca"  # iql_ca | iql_so | iql_dm | bc
+    method: str = "iql_ca"  # a key of fanav_trl.learn.methods.METHODS: iql_ca | iql_so | iql_dm | bc
     dataset: str | None = None  # folder written by fanav_trl.learn.data.DatasetWriter
     run_dir: str = "runs/iql_ca_seed0"
     seed: int = 0
@@ -284,7 +285,8 @@ class _Run:
         col = _select_rows(col_raw, "col", keep_ids=True)
         if exp is None:
             raise ValueError("D_exp is empty; every method needs successful demonstrations")
-        if col is None and (cfg.method == "iql_dm" or (cfg.method == "iql_ca" and cfg.ratio != 0)):
+        self.spec: MethodSpec = METHODS[cfg.method]
+        if col is None and self.spec.needs_collisions(cfg.ratio):
             raise ValueError(f"method {cfg.method} needs collision episodes but D_col is empty; use method=iql_so")
         obs_dim = exp.get(OBSERVATION).shape[-1]
         act_dim = exp.get(ACTION).shape[-1]
@@ -314,18 +316,18 @@ class _Run:
         self.exp_td, self.col_td = exp, col_train
 
         g = cfg.seed * 1000
-        m = cfg.method
+        spec = self.spec
         B = cfg.batch_size
-        if m == "bc":
+        if not spec.has_critic:
             self.critic_rb = None
         else:
-            ratio = {"iql_ca": cfg.ratio, "iql_so": 0.0, "iql_dm": "natural"}[m]
+            ratio = spec.critic_ratio(cfg.ratio)
             col_buf = _buffer(col_train) if (col_train is not None and ratio != 0) else None
             self.critic_rb = RatioReplayBuffer(
                 _buffer(exp), col_buf, ratio=ratio, batch_size=B, rounding=cfg.rounding, seed=g + 1, device=device
             )
-        if m == "bc" or cfg.actor_batch == "separate":
-            if m == "iql_dm":
+        if not spec.has_critic or cfg.actor_batch == "separate":
+            if spec.actor_ratio() == "natural":
                 self.actor_rb = RatioReplayBuffer(
                     _buffer(exp), _buffer(col_train), ratio="natural", batch_size=B, seed=g + 11, device=device
                 )
@@ -339,12 +341,11 @@ class _Run:
         torch.manual_seed(cfg.seed)
         self.actor = make_actor(obs_dim, cfg.action_low, cfg.action_high, cfg.hidden).to(device)
         self.optim: dict[str, torch.optim.Optimizer] = {}
-        if m == "bc":
-            self.loss = BCLoss(self.actor).to(device)
+        if not spec.has_critic:
+            self.loss = spec.loss(self.actor).to(device)
             self.updater = None
         else:
-            cls = FailureAwareIQLLoss if m == "iql_ca" else IQLLoss
-            self.loss = cls(
+            self.loss = spec.loss(
                 self.actor,
                 make_qvalue(obs_dim, act_dim, cfg.hidden),
                 make_value(obs_dim, cfg.hidden),
@@ -504,7 +505,7 @@ def diagnostics(run: _Run) -> dict[str, float]:
     w = min(exp(beta A), 100) on D_exp probe rows (1.0 = uniform weights, i.e. IQL behaves like BC);
     ``w_clamped_exp``: share of those weights at the clamp.
     """
-    if run.cfg.method == "bc":
+    if not run.spec.has_critic:
         return {}
     loss = run.loss
     out: dict[str, float] = {}
@@ -790,14 +791,15 @@ def train_stack(
         raise ValueError("train_stack needs at least one TrainConfig")
     for c in cfgs:
         c.validate()
-    _check_stackable([c for c in cfgs if c.method != "bc"] or cfgs)
-    _check_stackable([c for c in cfgs if c.method == "bc"] or cfgs)
+    critic = [METHODS[c.method].has_critic for c in cfgs]
+    _check_stackable([c for c, q in zip(cfgs, critic) if q] or cfgs)
+    _check_stackable([c for c, q in zip(cfgs, critic) if not q] or cfgs)
     data = _resolve_data(cfgs[0], data)
     check_precision(cfgs[0].precision, cfgs[0].device)
     if cfgs[0].num_threads is not None:
         torch.set_num_threads(int(cfgs[0].num_threads))
     results: dict[int, TrainResult] = {}
-    groups = [[i for i, c in enumerate(cfgs) if c.method != "bc"], [i for i, c in enumerate(cfgs) if c.method == "bc"]]
+    groups = [[i for i, q in enumerate(critic) if q], [i for i, q in enumerate(critic) if not q]]
     for idx in groups:
         if idx:
             for i, r in zip(idx, _train_group([cfgs[i] for i in idx], data, callback)):
