@@ -12,7 +12,7 @@ ReLU MLPs, batch 256, twin Q), and each includes its own batch sampling:
 (a)  stock ``torchrl.objectives.IQLLoss`` updated as TorchRL's ``iql_offline.py`` does it: one
      ``TensorDictReplayBuffer.sample()``, ``loss(td)``, ``(actor + value + q).backward()``, grouped
      Adam step, ``SoftUpdate``; one batch for all three losses (its FLOPs are counted for that);
-(a') the reference Algorithm-1 update of :func:`fanav_trl.learn.training._update` (RatioReplayBuffer
+(a') the reference Algorithm-1 update of :class:`fanav_trl.learn.training.ReferenceEngine` (RatioReplayBuffer
      critic batch at rho = 0.015, separate actor batch);
 (b)  the fused single-run update (:mod:`fanav_trl.learn.fused`), float32 and bf16 matmuls;
 (c)  K runs stacked (K from ``ks``; aggregate updates/s = K x steps/s), float32 and bf16;
@@ -64,7 +64,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fanav_trl.learn import fused as F  # noqa: E402
-from fanav_trl.learn.training import TrainConfig, _Run, _update, synthetic_rows  # noqa: E402
+from fanav_trl.learn.training import ReferenceEngine, Run, TrainConfig, synthetic_rows  # noqa: E402
 
 OBS, HIDDEN, BATCH = 40, (256, 256), 256
 
@@ -164,13 +164,8 @@ def stock_iql(data, device):
 
 def reference_update(data, device):
     cfg = TrainConfig(method="iql_ca", progress=False, device=str(device))
-    run = _Run(cfg, data, device)
-    counter = [0]
-
-    def step():
-        counter[0] += 1
-        return _update(run, counter[0])
-
+    run = Run(cfg, data, device)
+    step = ReferenceEngine(run).step
     eng = F.StackedIQL.from_runs([run])
     return step, 1, eng.flops_per_step(BATCH)
 
@@ -181,7 +176,7 @@ def fused_stack(data, device, k, precision, compile_=False):
         TrainConfig(method=methods[i % 3] if k > 1 else "iql_ca", seed=i, progress=False, device=str(device))
         for i in range(k)
     ]
-    runs = [_Run(c, data, device) for c in cfgs]
+    runs = [Run(c, data, device) for c in cfgs]
     eng = F.StackedIQL.from_runs(runs, precision=precision, compile=compile_)
     sampler = F.StackedSampler.from_runs(runs, F.FusedData.from_run(runs[0]))
 
@@ -202,7 +197,7 @@ def fused_protocol(data, device, precision, compile_=False, seeds=5):
     bc = [TrainConfig(method="bc", seed=s, progress=False, device=str(device)) for s in range(seeds)]
     parts = []
     for cfgs in (iql, bc):
-        runs = [_Run(c, data, device) for c in cfgs]
+        runs = [Run(c, data, device) for c in cfgs]
         eng = F.StackedIQL.from_runs(runs, precision=precision, compile=compile_)
         parts.append((eng, F.StackedSampler.from_runs(runs, F.FusedData.from_run(runs[0]))))
 

@@ -14,7 +14,7 @@ import torch
 from fanav_trl import diagnostics as dg
 from fanav_trl.learn.data import DatasetWriter, Episode
 from fanav_trl.learn.models import load_actor, make_actor
-from fanav_trl.learn.training import TrainConfig, _Run, diagnostics, synthetic_rows, train
+from fanav_trl.learn.training import Run, TrainConfig, diagnostics, synthetic_rows, train
 from fanav_trl.sim.env import NavSim
 from fanav_trl.sim.scenario import Task
 
@@ -177,7 +177,7 @@ def test_checkpoint_loader_round_trips_a_real_run(tmp_path, data):
     with pytest.raises(FileNotFoundError, match=r"step 15; on disk: \[10, 20\]"):
         dg.load_run(tmp_path / "ca", 15)
     # the loss module of that checkpoint, as training holds it
-    run = _Run(cfg, data, torch.device("cpu"))
+    run = Run(cfg, data, torch.device("cpu"))
     path = tmp_path / "ca" / "checkpoints" / "ckpt_00000020.pt"
     run.load_state_dict(torch.load(path, weights_only=True), path)
     loss, probe = run.loss, run.probes["exp"]

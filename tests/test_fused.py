@@ -10,7 +10,7 @@ import torch
 
 from fanav_trl.learn import fused
 from fanav_trl.learn.fused import FusedData, StackedIQL, StackedSampler, check_precision, stack_batches
-from fanav_trl.learn.training import TrainConfig, _Run, synthetic_rows, train, train_seeds, train_stack
+from fanav_trl.learn.training import Run, TrainConfig, synthetic_rows, train, train_seeds, train_stack
 
 torch.set_num_threads(1)
 
@@ -36,7 +36,7 @@ def _max_diff(a: dict, b: dict) -> float:
 
 
 def _reference_step(run, mix, act):
-    """The reference Algorithm-1 step of training._update on given (prepared) batches."""
+    """The reference Algorithm-1 step of training.ReferenceEngine on given (prepared) batches."""
     loss, opt = run.loss, run.optim
     out = {}
     if mix is not None:
@@ -61,10 +61,10 @@ def _reference_step(run, mix, act):
 )
 def test_fused_equals_reference_update_on_the_same_batches(data, method, actor_batch):
     cfg = TrainConfig(method=method, actor_batch=actor_batch, reward_scale=0.5, **SMALL)
-    ref = _Run(cfg, data, torch.device("cpu"))
+    ref = Run(cfg, data, torch.device("cpu"))
     eng = StackedIQL.from_runs([ref])  # same initial parameters as the reference run
     store = FusedData.from_run(ref)
-    fused_run = _Run(cfg, data, torch.device("cpu"))  # holds the fused parameters after write_back
+    fused_run = Run(cfg, data, torch.device("cpu"))  # holds the fused parameters after write_back
     lo, hi = cfg.action_low, cfg.action_high
     for step in range(1, 5):
         mix = ref.prep(ref.critic_rb.sample()) if ref.critic_rb is not None else None
@@ -90,7 +90,7 @@ def test_fused_equals_reference_update_on_the_same_batches(data, method, actor_b
 
 def test_log_prob_is_torchrl_tanh_normal(data):
     cfg = TrainConfig(method="bc", **SMALL)
-    run = _Run(cfg, data, torch.device("cpu"))
+    run = Run(cfg, data, torch.device("cpu"))
     batch = run.prep(run.actor_rb.sample())
     store = FusedData.from_run(run)
     b = store.from_tensordict(batch, low=cfg.action_low, high=cfg.action_high)
@@ -109,7 +109,7 @@ def test_vectorised_stack_equals_separate_runs(data):
         TrainConfig(method="iql_so", seed=1, **SMALL),
         TrainConfig(method="iql_dm", seed=2, **SMALL),
     ]
-    runs = [_Run(c, data, torch.device("cpu")) for c in cfgs]
+    runs = [Run(c, data, torch.device("cpu")) for c in cfgs]
     stack = StackedIQL.from_runs(runs)
     singles = [StackedIQL.from_runs([r]) for r in runs]
     store = FusedData.from_run(runs[0])
@@ -122,7 +122,7 @@ def test_vectorised_stack_equals_separate_runs(data):
             for name in ("loss_value", "loss_qvalue", "loss_actor"):
                 assert one[name][0].item() == pytest.approx(out[name][k].item(), rel=1e-5, abs=1e-6)
     for k, eng in enumerate(singles):
-        a, b = _Run(cfgs[k], data, torch.device("cpu")), _Run(cfgs[k], data, torch.device("cpu"))
+        a, b = Run(cfgs[k], data, torch.device("cpu")), Run(cfgs[k], data, torch.device("cpu"))
         stack.write_back(k, a.loss)
         eng.write_back(0, b.loss)
         assert _max_diff(_params(a), _params(b)) < 1e-6
@@ -143,10 +143,10 @@ def test_compiled_step_equals_eager_step(data, precision):
     small = dict(SMALL, hidden=(64, 64))  # 64-wide hidden layers run in bf16 (layer_dtypes)
     cfgs = [TrainConfig(method=m, seed=s, **small) for s, m in enumerate(("iql_ca", "iql_dm"))]
     eager, compiled = (
-        StackedIQL.from_runs([_Run(c, data, torch.device("cpu")) for c in cfgs], precision=precision, compile=c)
+        StackedIQL.from_runs([Run(c, data, torch.device("cpu")) for c in cfgs], precision=precision, compile=c)
         for c in (False, True)
     )
-    runs = [_Run(c, data, torch.device("cpu")) for c in cfgs]
+    runs = [Run(c, data, torch.device("cpu")) for c in cfgs]
     sampler = StackedSampler.from_runs(runs, FusedData.from_run(runs[0]))
     # fp32: same math up to operation order; bf16: the compiled bias add is float32, the eager one bf16
     tol = dict(rel=1e-5, abs=1e-6) if precision == "fp32" else dict(rel=2e-2, abs=2e-3)
@@ -223,7 +223,7 @@ def test_sampler_ratio_semantics():
 
 def _short_run(data, precision, steps=300):
     cfg = TrainConfig(method="iql_ca", hidden=(64, 64), batch_size=64, ratio=0.1, seed=4, progress=False)
-    run = _Run(cfg, data, torch.device("cpu"))
+    run = Run(cfg, data, torch.device("cpu"))
     eng = StackedIQL.from_runs([run], precision=precision)
     sampler = StackedSampler.from_runs([run], FusedData.from_run(run))
     hist = []
@@ -264,7 +264,7 @@ def test_bf16_tracks_fp32_or_refuses_clearly(data, monkeypatch):
 
 def test_denormal_adam_moments_are_zeroed_every_100_steps(data):
     """Moments below float32's smallest normal (x86 computes them ~100x slower) become 0, every 100 steps."""
-    run = _Run(TrainConfig(method="iql_ca", **SMALL), data, torch.device("cpu"))
+    run = Run(TrainConfig(method="iql_ca", **SMALL), data, torch.device("cpu"))
     eng = StackedIQL.from_runs([run])
     sampler = StackedSampler.from_runs([run], FusedData.from_run(run))
     eng.step(*sampler.sample())  # creates the Adam state

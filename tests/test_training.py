@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from fanav_trl.learn.models import load_actor
-from fanav_trl.learn.training import TrainConfig, _Run, synthetic_rows, train
+from fanav_trl.learn.training import Run, TrainConfig, synthetic_rows, train
 
 torch.set_num_threads(1)
 
@@ -52,7 +52,7 @@ def test_short_iql_ca_run_lowers_losses_and_ranks_collision_states_lower(tmp_pat
     assert last["r_crash"] == pytest.approx(-10.0)
     assert 0 < last["ess_exp"] <= 1.0 and last["updates_per_s"] > 0
     # each loss, on one fixed batch and under the final targets, is lower with the trained parameters
-    init = _Run(cfg, data, torch.device("cpu"))
+    init = Run(cfg, data, torch.device("cpu"))
     init_sd = {k: v.clone() for k, v in init.loss.state_dict().items()}
     final_sd = torch.load(tmp_path / "ca" / "checkpoints" / "ckpt_00000400.pt", weights_only=True)["loss"]
     batch = _fixed_batch(data)
@@ -134,7 +134,7 @@ def test_refuses_other_method_or_settings(tmp_path, data):
 def test_non_finite_loss_stops_naming_step_and_checkpoint(tmp_path, data, monkeypatch):
     cfg = TrainConfig(method="iql_ca", run_dir=str(tmp_path / "n"), steps=60, ratio=0.1, **TINY)
     poisoned = []
-    orig = _Run.prep
+    orig = Run.prep
 
     def prep(self, td):  # from step 26 on, every batch carries NaN rewards
         td = orig(self, td)
@@ -142,7 +142,7 @@ def test_non_finite_loss_stops_naming_step_and_checkpoint(tmp_path, data, monkey
             td.set(("next", "reward"), td.get(("next", "reward")) * float("nan"))
         return td
 
-    monkeypatch.setattr(_Run, "prep", prep)
+    monkeypatch.setattr(Run, "prep", prep)
     with pytest.raises(FloatingPointError) as err:
         train(cfg, data, callback=lambda step, _: poisoned.append(step) if step == 25 else None)
     msg = str(err.value)
@@ -169,7 +169,7 @@ def test_baselines_run(tmp_path, data, method):
 def test_shared_actor_batch_and_crash_oversampling(tmp_path, data):
     cfg = TrainConfig(method="iql_ca", run_dir=str(tmp_path / "s"), steps=10, actor_batch="shared", ratio=0.1,
                       crash_oversample=4, **TINY)  # fmt: skip
-    run = _Run(cfg, data, torch.device("cpu"))
+    run = Run(cfg, data, torch.device("cpu"))
     assert run.actor_rb is None
     assert run.col_td.shape[0] == 240 + 3 * 30  # 30 crash rows counted 4 times
     assert train(cfg, data).step == 10

@@ -1,6 +1,6 @@
 """Fast IQL / BC updates: one fused update for K runs stacked side by side (K = 1 is a single run).
 
-The reference update (:func:`fanav_trl.learn.training._update`) goes through TensorDicts, the
+The reference update (:class:`fanav_trl.learn.training.ReferenceEngine`) goes through TensorDicts, the
 :class:`~fanav_trl.learn.buffers.RatioReplayBuffer` machinery, TorchRL's vmap'd twin Q and three
 plain Adam optimizers. This module computes the same Algorithm-1 step on raw tensors:
 
@@ -52,11 +52,11 @@ are per run); BC runs form their own stack (no critics).
 Examples:
     >>> import torch
     >>> from fanav_trl.learn.fused import StackedIQL, StackedSampler, FusedData
-    >>> from fanav_trl.learn.training import TrainConfig, _Run, synthetic_rows
+    >>> from fanav_trl.learn.run import Run, TrainConfig, synthetic_rows
     >>> data = {"exp": synthetic_rows(20, "exp"), "col": synthetic_rows(5, "col", seed=1)}
     >>> small = dict(hidden=(32, 32), batch_size=16, ratio=0.1)
     >>> cfgs = [TrainConfig(method="iql_ca", seed=s, **small) for s in (0, 1)]
-    >>> runs = [_Run(c, data, torch.device("cpu")) for c in cfgs]
+    >>> runs = [Run(c, data, torch.device("cpu")) for c in cfgs]
     >>> engine = StackedIQL.from_runs(runs)
     >>> store = FusedData.from_run(runs[0])
     >>> sampler = StackedSampler.from_runs(runs, store)
@@ -348,7 +348,7 @@ class FusedData:
 
     @classmethod
     def from_run(cls, run) -> FusedData:
-        """The storage of a :class:`fanav_trl.learn.training._Run` (its exp rows and training col rows)."""
+        """The storage of a :class:`fanav_trl.learn.run.Run` (its exp rows and training col rows)."""
         cfg = run.cfg
         return cls(
             run.exp_td,
@@ -446,7 +446,7 @@ class StackedSampler:
 
     @classmethod
     def from_runs(cls, runs, store: FusedData) -> StackedSampler:
-        """Ratios and seeds of training ``_Run`` objects (see :func:`run_ratios`)."""
+        """Ratios and seeds of training ``Run`` objects (see :func:`run_ratios`)."""
         crit, act = zip(*(run_ratios(r.cfg, store.n_exp, store.n_col) for r in runs))
         return cls(
             store,
@@ -489,7 +489,7 @@ class StackedSampler:
 
 
 def run_ratios(cfg, n_exp: int, n_col: int) -> tuple[float | None, float | None]:
-    """(critic-batch, actor-batch) collision shares of a TrainConfig, as the reference ``_Run`` samples."""
+    """(critic-batch, actor-batch) collision shares of a TrainConfig, as the reference ``Run`` samples."""
     natural = n_col / (n_exp + n_col) if n_exp + n_col else 0.0
     spec = METHODS[cfg.method]
     act = spec.actor_ratio()
@@ -586,10 +586,10 @@ class StackedIQL:
         if compile:
             self._compile()
 
-    # ---------------------------------------------------------------- construction from _Run objects
+    # ---------------------------------------------------------------- construction from Run objects
     @classmethod
     def from_runs(cls, runs, *, precision: str | None = None, compile: bool | None = None) -> StackedIQL:
-        """An engine over the networks of training ``_Run`` objects (same sizes and hyperparameters)."""
+        """An engine over the networks of training ``Run`` objects (same sizes and hyperparameters)."""
         cfg = runs[0].cfg
         specs = [METHODS[r.cfg.method] for r in runs]
         crit = [sp.has_critic for sp in specs]
