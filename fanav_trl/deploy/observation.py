@@ -62,9 +62,9 @@ class ObservationBuilder:
     Examples:
         >>> import numpy as np
         >>> b = ObservationBuilder()
-        >>> obs = b(np.full(1080, 2.5), goal=(4.0, 0.5 * np.pi), velocity=(0.25, 0.0))
+        >>> obs = b(np.full(1080, 2.5), goal=(5.0, 0.5 * np.pi), velocity=(0.25, 0.0))
         >>> obs.shape, float(obs[0]), float(obs[36]), float(obs[37]), float(obs[38])
-        ((40,), 0.5, 0.4, 0.5, 0.5)
+        ((40,), 0.5, 0.5, 0.5, 0.5)
     """
 
     beams: int = 1080

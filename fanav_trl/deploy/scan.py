@@ -3,7 +3,11 @@
 The layout (:class:`fanav_trl.sim.scenario.LidarProfile`): ``beams`` beams over a field of view of
 ``fov_deg`` centred on the heading, beam ``j`` at the centre of its bin,
 ``theta_j = -fov/2 + (j + 0.5) * fov / beams`` (radians, robot frame, counter-clockwise positive,
-so beam 0 is the rightmost), ranges in metres with misses reading ``max_range``.
+so beam 0 is the rightmost), ranges in metres with misses reading ``max_range``, measured from a
+scanner on the robot's vertical axis facing forward (the robot profile's mount is (0, 0, z)): give
+these functions a scan or cloud in such a frame (a scanner mounted yawed by ``psi`` only needs
+``angle_min + psi``; an upside-down one is passed as ``-angle_min, -angle_increment``: a negative
+increment is accepted).
 
 :func:`laserscan_to_ranges` (a 2-D scan, the fields of ROS ``sensor_msgs/LaserScan``), rules:
 
