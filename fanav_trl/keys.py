@@ -23,24 +23,58 @@ key                    shape    meaning
 
 Dataset side (``fanav_trl.learn.data``), one row per transition; per-row scalars have shape (1,):
 
-=============================  =============================================================
-``is_exp``                     bool, True for rows of D_exp (set again by RatioReplayBuffer)
-``episode``                    int64 global episode id
-``step``                       int64 index of the transition in its episode
-``regime``                     int64 collection regime of the episode (0 clean, 1 armed but not
-                               triggered, 2 noise burst, 3 drive-at-goal, 4 frozen turn)
-``injected``                   bool, this action came from an injected bad controller
-``pose``, ``goal``             as above (kept for plots and diagnostics; never a policy input)
-``("next", "observation")``    the observation after the step; also ``("next", "pose")``,
-                               ``("next", "success")``, ``("next", "collision")``,
-                               ``("next", "reward")``, ``("next", "terminated")``,
-                               ``("next", "truncated")``, ``("next", "done")``
-``scan``                       only when collected with ``keep_scan=True`` (1080 floats a row)
-=============================  =============================================================
+=============================  =======  ====================================================
+key                            dtype    meaning
+=============================  =======  ====================================================
+``observation``                float32  policy input at t
+``action``                     float32  (v_cmd [m/s], w_cmd [rad/s])
+``("next", "observation")``    float32  policy input at t+1
+``("next", "reward")``         float32  reward of the step
+``("next", "terminated")``     bool     True at the last step of D_exp and D_col episodes
+``("next", "truncated")``      bool     True at the last step of timeout episodes
+``("next", "done")``           bool     terminated or truncated
+``("next", "success")``        bool     reached the goal at t+1
+``("next", "collision")``      bool     touched an obstacle at t+1
+``is_exp``                     bool     True for rows of D_exp (set again by RatioReplayBuffer)
+``episode``                    int64    global episode id (commit order, unique across stores)
+``step``                       int64    index of the transition in its episode (0..L-1)
+``regime``                     int64    collection regime of the episode (0 clean, 1 armed but not
+                                        triggered, 2 noise burst, 3 drive-at-goal, 4 frozen turn)
+``injected``                   bool     this action came from an injected bad controller
+``pose``, ``("next", "pose")`` float32  (x [m], y [m], theta [rad]) if present (plots and
+                                        diagnostics only; never a policy input)
+``goal``                       float32  (d [m], phi [rad]) goal in the robot frame, if present
+``scan``                       float32  full LiDAR ranges [m], only with ``keep_scan=True``
+=============================  =======  ====================================================
+
+The learning wing (``fanav_trl.learn``) reads these names from the constants below (nested keys as tuples, e.g.
+:data:`NEXT_REWARD` ``== ("next", "reward")``), never from string literals.
 """
 
 OBSERVATION = "observation"
 ACTION = "action"
+NEXT = "next"
+REWARD = "reward"
+TERMINATED = "terminated"
+TRUNCATED = "truncated"
+DONE = "done"
+SUCCESS = "success"
+COLLISION = "collision"
+SCAN = "scan"
+GOAL = "goal"
+VELOCITY = "velocity"
+POSE = "pose"
 IS_EXP = "is_exp"
 EPISODE = "episode"
 STEP = "step"
+REGIME = "regime"
+INJECTED = "injected"
+
+NEXT_OBSERVATION = (NEXT, OBSERVATION)
+NEXT_REWARD = (NEXT, REWARD)
+NEXT_TERMINATED = (NEXT, TERMINATED)
+NEXT_TRUNCATED = (NEXT, TRUNCATED)
+NEXT_DONE = (NEXT, DONE)
+NEXT_SUCCESS = (NEXT, SUCCESS)
+NEXT_COLLISION = (NEXT, COLLISION)
+NEXT_POSE = (NEXT, POSE)

@@ -85,6 +85,7 @@ from fanav_trl.evaluate import (  # noqa: E402
     room_rates,
     write_table,
 )
+from fanav_trl.files import atomic_write  # noqa: E402
 from fanav_trl.learn.fused import retain_freed_memory  # noqa: E402
 from fanav_trl.learn.methods import METHODS  # noqa: E402
 from fanav_trl.stats import (  # noqa: E402
@@ -395,9 +396,8 @@ def evaluate_cached(paths: list[Path], kwargs: dict, workers: int = 1) -> list[E
         part = todo[k:k + chunk]
         results = evaluate_checkpoints([p for _, p, _ in part], workers=workers, **kwargs)
         for (i, _, cache), res in zip(part, results):
-            tmp = cache.with_suffix(".tmp")
-            tmp.write_text(json.dumps(_result_to_json(res)))
-            tmp.replace(cache)
+            text = json.dumps(_result_to_json(res))
+            atomic_write(cache, lambda tmp, text=text: Path(tmp).write_text(text), durable=False)
             out[i] = res
     return out  # type: ignore[return-value]
 

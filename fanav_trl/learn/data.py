@@ -23,28 +23,8 @@ Three pieces, usable on any TensorDict stream that follows the key contract of
 * :func:`load_dataset` opens a folder and returns :class:`Datasets` with ``.exp``, ``.col`` and
   ``.timeout`` ``TensorDictReplayBuffer`` s holding exactly the committed rows, and ``.metadata``.
 
-Row layout (one row per transition, all with a trailing ``[1]`` feature dim where scalar):
-
-=============================  ==========  ================================================
-key                            dtype       meaning
-=============================  ==========  ================================================
-``observation``                float32     policy input at t
-``action``                     float32     (v_cmd [m/s], w_cmd [rad/s])
-``("next", "observation")``    float32     policy input at t+1
-``("next", "reward")``         float32     reward of the step
-``("next", "terminated")``     bool        True at the last step of D_exp and D_col episodes
-``("next", "truncated")``      bool        True at the last step of timeout episodes
-``("next", "done")``           bool        terminated or truncated
-``("next", "success")``        bool        reached the goal at t+1
-``("next", "collision")``      bool        touched an obstacle at t+1
-``is_exp``                     bool        True for rows of D_exp
-``episode``                    int64       global episode id (commit order, unique across stores)
-``step``                       int64       index of the transition inside its episode (0..L-1)
-``regime``                     int64       which collection regime produced the episode
-``pose``, ``("next", "pose")`` float32     (x [m], y [m], theta [rad]) if present (plots only)
-``goal``                       float32     (d [m], phi [rad]) goal in robot frame, if present
-``scan``                       float32     full LiDAR ranges [m], only with ``keep_scan=True``
-=============================  ==========  ================================================
+Row layout: one row per transition, every key, dtype and meaning as :mod:`fanav_trl.keys` lists them
+(scalars with a trailing ``[1]`` feature dim).
 """
 
 from __future__ import annotations
@@ -61,6 +41,33 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+
+from fanav_trl.files import atomic_write
+from fanav_trl.keys import (
+    ACTION,
+    COLLISION,
+    DONE,
+    EPISODE,
+    GOAL,
+    IS_EXP,
+    NEXT,
+    NEXT_COLLISION,
+    NEXT_DONE,
+    NEXT_OBSERVATION,
+    NEXT_POSE,
+    NEXT_REWARD,
+    NEXT_SUCCESS,
+    NEXT_TERMINATED,
+    NEXT_TRUNCATED,
+    OBSERVATION,
+    POSE,
+    REGIME,
+    SCAN,
+    STEP,
+    SUCCESS,
+    TERMINATED,
+    TRUNCATED,
+)
 
 __all__ = [
     "SCHEMA",
@@ -81,21 +88,20 @@ SCHEMA = "fanav_trl.dataset"
 SCHEMA_VERSION = 1
 OUTCOMES = ("exp", "col", "timeout")
 
-_NEXT = "next"
 # keys every collector batch must carry (tensordict nested keys)
 REQUIRED_KEYS = (
-    "observation",
-    "action",
-    (_NEXT, "observation"),
-    (_NEXT, "reward"),
-    (_NEXT, "terminated"),
-    (_NEXT, "truncated"),
-    (_NEXT, "done"),
-    (_NEXT, "success"),
-    (_NEXT, "collision"),
+    OBSERVATION,
+    ACTION,
+    NEXT_OBSERVATION,
+    NEXT_REWARD,
+    NEXT_TERMINATED,
+    NEXT_TRUNCATED,
+    NEXT_DONE,
+    NEXT_SUCCESS,
+    NEXT_COLLISION,
 )
 # copied when present
-OPTIONAL_KEYS = ("pose", (_NEXT, "pose"), "goal")
+OPTIONAL_KEYS = (POSE, NEXT_POSE, GOAL)
 TRAJ_IDS = ("collector", "traj_ids")
 MASK = ("collector", "mask")
 
@@ -167,7 +173,7 @@ class EpisodeSplitter:
         extra_keys: further per-step keys to copy (e.g. ``"injected"``).
     """
 
-    def __init__(self, *, keep_scan: bool = False, regime_key: str = "regime",
+    def __init__(self, *, keep_scan: bool = False, regime_key: str = REGIME,
                  extra_keys: Sequence[str | tuple[str, ...]] = ()):
         self.keep_scan = bool(keep_scan)
         self.regime_key = regime_key
@@ -208,7 +214,7 @@ class EpisodeSplitter:
             raise DatasetError(
                 f"collector batch lacks keys {missing}; the env must output them (see fanav_trl.keys)"
             )
-        if self.keep_scan and "scan" not in keys:
+        if self.keep_scan and SCAN not in keys:
             raise DatasetError("keep_scan=True but the batch has no 'scan' key; drop keep_scan or add it")
         if batch.ndim == 0:
             raise DatasetError("collector batch has no batch dimension; expected [..., T] or [N*T]")
@@ -239,15 +245,15 @@ class EpisodeSplitter:
     def _select(self, batch: TensorDictBase, keys: set) -> TensorDictBase:
         want = list(REQUIRED_KEYS) + [k for k in OPTIONAL_KEYS if k in keys] + list(self.extra_keys)
         if self.keep_scan:
-            want.append("scan")
+            want.append(SCAN)
         missing = [_kstr(k) for k in self.extra_keys if k not in keys]
         if missing:
             raise DatasetError(f"extra_keys {missing} are not in the collector batch; remove them")
         out = batch.select(*want)
         if self.regime_key in keys:
-            out.set("regime", batch.get(self.regime_key).to(torch.int64).reshape(*batch.shape, 1))
+            out.set(REGIME, batch.get(self.regime_key).to(torch.int64).reshape(*batch.shape, 1))
         else:
-            out.set("regime", torch.zeros(*batch.shape, 1, dtype=torch.int64))
+            out.set(REGIME, torch.zeros(*batch.shape, 1, dtype=torch.int64))
         return out.to_tensordict() if not isinstance(out, TensorDict) else out
 
     def _finish(self, key, piece: TensorDictBase, out: list, order: list, t: int, s: int) -> None:
@@ -268,17 +274,17 @@ class EpisodeSplitter:
 
     def _classify(self, data: TensorDictBase, source) -> Episode:
         L = data.shape[0]
-        nxt = data.get(_NEXT)
-        done = nxt.get("done").reshape(L)
+        nxt = data.get(NEXT)
+        done = nxt.get(DONE).reshape(L)
         if done[:-1].any():
             raise DatasetError(
                 f"episode from source {source} has done=True before its last step; the collector "
                 "batch mixes episodes under one trajectory id (use the collector's traj_ids)"
             )
-        succ = bool(nxt.get("success")[-1].any())
-        coll = bool(nxt.get("collision")[-1].any())
-        term = bool(nxt.get("terminated")[-1].any())
-        trunc = bool(nxt.get("truncated")[-1].any())
+        succ = bool(nxt.get(SUCCESS)[-1].any())
+        coll = bool(nxt.get(COLLISION)[-1].any())
+        term = bool(nxt.get(TERMINATED)[-1].any())
+        trunc = bool(nxt.get(TRUNCATED)[-1].any())
         if coll:
             outcome = "col"  # a crash counts as a crash even on the goal
         elif succ:
@@ -295,10 +301,10 @@ class EpisodeSplitter:
                 f"episode from source {source} ended in {outcome} but ('next','terminated') is False; "
                 "success and collision must set terminated"
             )
-        data.set("step", torch.arange(L, dtype=torch.int64).unsqueeze(-1))
-        regime = int(data.get("regime")[-1].item())
-        data.set("regime", torch.full((L, 1), regime, dtype=torch.int64))
-        data.set("is_exp", torch.full((L, 1), outcome == "exp", dtype=torch.bool))
+        data.set(STEP, torch.arange(L, dtype=torch.int64).unsqueeze(-1))
+        regime = int(data.get(REGIME)[-1].item())
+        data.set(REGIME, torch.full((L, 1), regime, dtype=torch.int64))
+        data.set(IS_EXP, torch.full((L, 1), outcome == "exp", dtype=torch.bool))
         self.finished[outcome] += 1
         return Episode(outcome=outcome, data=data, regime=regime, source=int(source) if not
                        isinstance(source, tuple) else int(source[1]))
@@ -313,7 +319,7 @@ class EpisodeSplitter:
         perm = torch.sort(vids, stable=True).indices  # groups contiguous, time order kept
         idx = idx[perm]
         uniq, counts = torch.unique_consecutive(vids[perm], return_counts=True)
-        done = flat.get((_NEXT, "done")).reshape(-1)
+        done = flat.get(NEXT_DONE).reshape(-1)
         start = 0
         for tid, c in zip(uniq.tolist(), counts.tolist()):
             rows_idx = idx[start:start + c]
@@ -336,7 +342,7 @@ class EpisodeSplitter:
     def _add_streams(self, streams: TensorDictBase) -> list[Episode]:
         out: list[Episode] = []
         order: list[tuple[int, int]] = []
-        done = streams.get((_NEXT, "done")).reshape(streams.shape)
+        done = streams.get(NEXT_DONE).reshape(streams.shape)
         for s in range(streams.shape[0]):
             ends = torch.nonzero(done[s]).squeeze(-1).tolist()
             begin = 0
@@ -373,24 +379,9 @@ def _diff(a: dict, b: dict, prefix: str = "") -> list[str]:
     return out
 
 
-def _atomic_write_json(path: Path, obj: dict, durable: bool = True) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.flush()
-        if durable:
-            os.fsync(f.fileno())
-    os.replace(tmp, path)
-    if durable:
-        _fsync_dir(path.parent)
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+def _write_json(path: Path, obj: dict, durable: bool = True) -> None:
+    text = json.dumps(obj, indent=1, sort_keys=True)
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text), durable=durable)
 
 
 def _layout(td: TensorDictBase) -> dict[str, dict]:
@@ -489,7 +480,7 @@ class DatasetWriter:
                 "created": now,
                 "updated": now,
             }
-            _atomic_write_json(meta_path, self.meta, durable)
+            _write_json(meta_path, self.meta, durable)
         self._stores: dict[str, TensorDictBase] | None = None
         if self.meta["layout"] is not None:
             self._stores = {o: TensorDict.load_memmap(self.path / o) for o in OUTCOMES}
@@ -559,19 +550,19 @@ class DatasetWriter:
             tmpl[0].expand(max(self.capacity[o], 1)).memmap_like(prefix=tmp)
             os.replace(tmp, final)
         self.meta["layout"] = lay
-        _atomic_write_json(self.path / "metadata.json", self.meta, self.durable)
+        _write_json(self.path / "metadata.json", self.meta, self.durable)
         self._stores = {o: TensorDict.load_memmap(self.path / o) for o in OUTCOMES}
 
     @staticmethod
     def _row_template(example: TensorDictBase) -> TensorDictBase:
         ex = example[:1].clone() if example.ndim else example.unsqueeze(0).clone()
-        ex.set("episode", torch.zeros(1, 1, dtype=torch.int64))
-        if "step" not in ex.keys():
-            ex.set("step", torch.zeros(1, 1, dtype=torch.int64))
-        if "is_exp" not in ex.keys():
-            ex.set("is_exp", torch.zeros(1, 1, dtype=torch.bool))
-        if "regime" not in ex.keys():
-            ex.set("regime", torch.zeros(1, 1, dtype=torch.int64))
+        ex.set(EPISODE, torch.zeros(1, 1, dtype=torch.int64))
+        if STEP not in ex.keys():
+            ex.set(STEP, torch.zeros(1, 1, dtype=torch.int64))
+        if IS_EXP not in ex.keys():
+            ex.set(IS_EXP, torch.zeros(1, 1, dtype=torch.bool))
+        if REGIME not in ex.keys():
+            ex.set(REGIME, torch.zeros(1, 1, dtype=torch.int64))
         return ex.zero_()  # one row, [1]
 
     # -- writing -------------------------------------------------------------------------------
@@ -595,10 +586,10 @@ class DatasetWriter:
             )
         rows = episode.data.clone()
         eid = self.meta["next_episode"] + self._staged_next
-        rows.set("episode", torch.full((L, 1), eid, dtype=torch.int64))
-        rows.set("is_exp", torch.full((L, 1), o == "exp", dtype=torch.bool))
-        if "step" not in rows.keys():
-            rows.set("step", torch.arange(L, dtype=torch.int64).unsqueeze(-1))
+        rows.set(EPISODE, torch.full((L, 1), eid, dtype=torch.int64))
+        rows.set(IS_EXP, torch.full((L, 1), o == "exp", dtype=torch.bool))
+        if STEP not in rows.keys():
+            rows.set(STEP, torch.arange(L, dtype=torch.int64).unsqueeze(-1))
         store = self._stores[o]
         try:
             store[at:at + L] = rows.select(*store.keys(include_nested=True, leaves_only=True))
@@ -642,7 +633,7 @@ class DatasetWriter:
             self.meta["complete"] = bool(complete)
         self.meta["updated"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
         self.meta["versions"] = library_versions()
-        _atomic_write_json(self.path / "metadata.json", self.meta, self.durable)
+        _write_json(self.path / "metadata.json", self.meta, self.durable)
         self._staged = {o: 0 for o in OUTCOMES}
         self._staged_eps = {o: 0 for o in OUTCOMES}
         self._staged_drop = {o: 0 for o in OUTCOMES}
@@ -796,7 +787,7 @@ def episode_slices(td: TensorDictBase) -> list[slice]:
     """Row slices of the episodes stored in ``td`` (rows of an episode are contiguous)."""
     if td.shape[0] == 0:
         return []
-    ep = td.get("episode").reshape(-1)
+    ep = td.get(EPISODE).reshape(-1)
     change = torch.nonzero(ep[1:] != ep[:-1]).squeeze(-1) + 1
     bounds = [0] + change.tolist() + [ep.shape[0]]
     return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
@@ -819,22 +810,22 @@ def check_dataset(ds: Datasets | str | os.PathLike) -> dict[str, Any]:
         for sl in episode_slices(td) if td.shape[0] else []:
             e = td[sl]
             L = e.shape[0]
-            eid = int(e.get("episode")[0])
+            eid = int(e.get(EPISODE)[0])
             if eid in seen:
                 raise DatasetError(f"episode {eid} appears twice ({o}); the dataset is corrupt")
             seen.add(eid)
-            if not torch.equal(e.get("step").reshape(-1), torch.arange(L)):
+            if not torch.equal(e.get(STEP).reshape(-1), torch.arange(L)):
                 raise DatasetError(f"episode {eid} in {o}: steps are not 0..{L - 1}")
-            nxt = e.get(_NEXT)
-            done = nxt.get("done").reshape(-1)
+            nxt = e.get(NEXT)
+            done = nxt.get(DONE).reshape(-1)
             if done[:-1].any() or not done[-1]:
                 raise DatasetError(f"episode {eid} in {o}: done is not set exactly at the last step")
-            isexp = e.get("is_exp").reshape(-1)
+            isexp = e.get(IS_EXP).reshape(-1)
             if bool((isexp != (o == "exp")).any()):
                 raise DatasetError(f"episode {eid} in {o}: is_exp is not {o == 'exp'} on every row")
-            term = nxt.get("terminated").reshape(-1)
-            trunc = nxt.get("truncated").reshape(-1)
-            last_s, last_c = bool(nxt.get("success")[-1].any()), bool(nxt.get("collision")[-1].any())
+            term = nxt.get(TERMINATED).reshape(-1)
+            trunc = nxt.get(TRUNCATED).reshape(-1)
+            last_s, last_c = bool(nxt.get(SUCCESS)[-1].any()), bool(nxt.get(COLLISION)[-1].any())
             if term[:-1].any():
                 raise DatasetError(f"episode {eid} in {o}: terminated before the last step")
             if o == "exp" and not (last_s and not last_c and term[-1]):

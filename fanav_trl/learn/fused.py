@@ -77,7 +77,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from fanav_trl.keys import ACTION, OBSERVATION
+from fanav_trl.keys import ACTION, IS_EXP, NEXT_OBSERVATION, NEXT_REWARD, NEXT_TERMINATED, OBSERVATION
 from fanav_trl.learn.methods import METHODS
 
 __all__ = [
@@ -325,9 +325,9 @@ class FusedData:
         parts = [exp] if col is None or col.shape[0] == 0 else [exp, col]
         obs = torch.cat([p.get(OBSERVATION) for p in parts], 0).float()
         act = torch.cat([p.get(ACTION) for p in parts], 0).float()
-        nxt = torch.cat([p.get(("next", OBSERVATION)) for p in parts], 0).float()
-        rew = torch.cat([p.get(("next", "reward")).reshape(-1, 1) for p in parts], 0).float()
-        term = torch.cat([p.get(("next", "terminated")).reshape(-1, 1) for p in parts], 0)
+        nxt = torch.cat([p.get(NEXT_OBSERVATION) for p in parts], 0).float()
+        rew = torch.cat([p.get(NEXT_REWARD).reshape(-1, 1) for p in parts], 0).float()
+        term = torch.cat([p.get(NEXT_TERMINATED).reshape(-1, 1) for p in parts], 0)
         low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
         act = torch.clamp(
             act, torch.as_tensor(a_lo, dtype=torch.float32), torch.as_tensor(a_hi, dtype=torch.float32)
@@ -382,7 +382,7 @@ class FusedData:
     def from_tensordict(self, td, *, low, high) -> Batch:
         """A :class:`Batch` ``[1, B]`` from an already prepared TensorDict batch (tests, reference checks)."""
         one = FusedData(td, None, low=low, high=high, a_lo=-math.inf, a_hi=math.inf, device=self.device)
-        is_exp = td.get("is_exp").reshape(1, -1).to(self.device)
+        is_exp = td.get(IS_EXP).reshape(1, -1).to(self.device)
         return one._split(one.rows.unsqueeze(0), is_exp)
 
 

@@ -21,7 +21,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives import IQLLoss, LossModule
 
-from fanav_trl.keys import IS_EXP
+from fanav_trl.keys import ACTION, IS_EXP
 
 __all__ = ["FailureAwareIQLLoss", "BCLoss", "masked_mean"]
 
@@ -164,7 +164,7 @@ class BCLoss(LossModule):
     class _AcceptedKeys:
         """action: dataset action; actor_mask: rows to imitate (bool); log_prob: log pi(a|s) output."""
 
-        action: NestedKey = "action"
+        action: NestedKey = ACTION
         actor_mask: NestedKey = IS_EXP
         log_prob: NestedKey = "_log_prob"
 

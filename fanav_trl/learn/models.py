@@ -28,7 +28,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -39,6 +38,7 @@ from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
+from fanav_trl.files import atomic_write
 from fanav_trl.keys import ACTION, OBSERVATION
 
 ACTOR_FORMAT = "fanav_trl.actor/1"
@@ -144,21 +144,6 @@ def make_value(obs_dim: int, hidden: Sequence[int] = (256, 256)) -> ValueOperato
     return ValueOperator(net, in_keys=[OBSERVATION], out_keys=["state_value"])
 
 
-def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        with open(tmp, "rb") as f:  # data on disk before the rename makes it visible
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_actor(actor: ProbabilisticActor, path: str | os.PathLike, metadata: dict | None = None) -> Path:
     """Write ``actor`` to ``path`` (a ``.pt`` file, plus a ``.json`` copy of its config beside it).
 
@@ -186,9 +171,9 @@ def save_actor(actor: ProbabilisticActor, path: str | os.PathLike, metadata: dic
         "config": config,
         "state_dict": {k: v.detach().cpu().clone() for k, v in actor.state_dict().items()},
     }
-    _atomic_write(path, lambda tmp: torch.save(payload, tmp))
+    atomic_write(path, lambda tmp: torch.save(payload, tmp))
     json_path = path.with_suffix(".json")
-    _atomic_write(json_path, lambda tmp: Path(tmp).write_text(json.dumps(config, indent=2) + "\n"))
+    atomic_write(json_path, lambda tmp: Path(tmp).write_text(json.dumps(config, indent=2) + "\n"))
     return path
 
 

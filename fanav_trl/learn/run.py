@@ -25,7 +25,20 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from torchrl.objectives import SoftUpdate
 
-from fanav_trl.keys import ACTION, EPISODE, IS_EXP, OBSERVATION, STEP
+from fanav_trl.keys import (
+    ACTION,
+    EPISODE,
+    IS_EXP,
+    NEXT_COLLISION,
+    NEXT_DONE,
+    NEXT_OBSERVATION,
+    NEXT_REWARD,
+    NEXT_SUCCESS,
+    NEXT_TERMINATED,
+    NEXT_TRUNCATED,
+    OBSERVATION,
+    STEP,
+)
 from fanav_trl.learn.buffers import RatioReplayBuffer
 from fanav_trl.learn.fused import PRECISIONS
 from fanav_trl.learn.methods import METHODS, MethodSpec
@@ -56,10 +69,10 @@ TRAIN_KEYS = (
     OBSERVATION,
     ACTION,
     IS_EXP,
-    ("next", OBSERVATION),
-    ("next", "reward"),
-    ("next", "terminated"),
-    ("next", "done"),
+    NEXT_OBSERVATION,
+    NEXT_REWARD,
+    NEXT_TERMINATED,
+    NEXT_DONE,
 )
 PRECRASH_STEPS = 5  # "last steps before a crash": the 5 transitions preceding the crash transition
 PROBE_ROWS = 1024
@@ -222,12 +235,12 @@ def _select_rows(td: TensorDictBase | None, name: str, keep_ids: bool) -> Tensor
         keys += [k for k in (EPISODE, STEP) if k in td.keys()]
     out = td.select(*keys).to_tensordict()
     out.set(IS_EXP, torch.full((out.shape[0], 1), name == "exp", dtype=torch.bool))
-    for k in ((("next", "terminated")), ("next", "done")):
+    for k in (NEXT_TERMINATED, NEXT_DONE):
         v = out.get(k)
         if v.ndim == 1:
             out.set(k, v.unsqueeze(-1))
-    if out.get(("next", "reward")).ndim == 1:
-        out.set(("next", "reward"), out.get(("next", "reward")).unsqueeze(-1))
+    if out.get(NEXT_REWARD).ndim == 1:
+        out.set(NEXT_REWARD, out.get(NEXT_REWARD).unsqueeze(-1))
     return out
 
 
@@ -286,7 +299,7 @@ class Run:
         if col is not None:
             col_train = col.exclude(EPISODE, STEP)
             if cfg.crash_oversample > 1:
-                crash = col_train.get(("next", "terminated")).reshape(-1)
+                crash = col_train.get(NEXT_TERMINATED).reshape(-1)
                 extra = col_train[crash].expand(cfg.crash_oversample - 1, int(crash.sum())).reshape(-1)
                 col_train = torch.cat([col_train, extra.clone()], 0)
         self.exp_td, self.col_td = exp, col_train
@@ -364,14 +377,14 @@ class Run:
         self.probes: dict[str, TensorDictBase | None] = {"exp": pick(exp), "col": None, "crash": None, "precrash": None}
         if col is not None:
             self.probes["col"] = pick(col)
-            term = col.get(("next", "terminated")).reshape(-1)
+            term = col.get(NEXT_TERMINATED).reshape(-1)
             self.probes["crash"] = pick(col, term)
             if steps_to_end is not None:
                 self.probes["precrash"] = pick(col, (steps_to_end >= 1) & (steps_to_end <= PRECRASH_STEPS))
 
     def prep(self, td: TensorDictBase) -> TensorDictBase:
         if self.cfg.reward_scale != 1.0:
-            td.set(("next", "reward"), td.get(("next", "reward")) * self.cfg.reward_scale)
+            td.set(NEXT_REWARD, td.get(NEXT_REWARD) * self.cfg.reward_scale)
         td.set(ACTION, torch.clamp(td.get(ACTION), self.a_lo, self.a_hi))
         return td
 
@@ -474,7 +487,7 @@ def diagnostics(run: Run) -> dict[str, float]:
     if run.probes["crash"] is not None:
         q, td = q_of(run.probes["crash"])
         out["q_crash"] = q.mean().item()
-        out["r_crash"] = td.get(("next", "reward")).mean().item()
+        out["r_crash"] = td.get(NEXT_REWARD).mean().item()
         out["v_crash_state"] = v_of(run.probes["crash"]).mean().item()
     return out
 
@@ -519,13 +532,13 @@ def synthetic_rows(
             IS_EXP: torch.full((n, 1), outcome == "exp"),
             EPISODE: torch.arange(first_episode, first_episode + n_episodes).repeat_interleave(length)[:, None],
             STEP: t[:, None],
-            ("next", OBSERVATION): obs_next,
-            ("next", "reward"): reward,
-            ("next", "terminated"): term,
-            ("next", "truncated"): torch.zeros(n, 1, dtype=torch.bool),
-            ("next", "done"): term.clone(),
-            ("next", "success"): term & (outcome == "exp"),
-            ("next", "collision"): term & (outcome == "col"),
+            NEXT_OBSERVATION: obs_next,
+            NEXT_REWARD: reward,
+            NEXT_TERMINATED: term,
+            NEXT_TRUNCATED: torch.zeros(n, 1, dtype=torch.bool),
+            NEXT_DONE: term.clone(),
+            NEXT_SUCCESS: term & (outcome == "exp"),
+            NEXT_COLLISION: term & (outcome == "col"),
         },
         [n],
     )

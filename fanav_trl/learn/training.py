@@ -54,9 +54,10 @@ from typing import Protocol
 
 import torch
 
+from fanav_trl.files import atomic_write
 from fanav_trl.learn.fused import FusedData, StackedIQL, StackedSampler, check_precision
 from fanav_trl.learn.methods import METHODS, MethodSpec
-from fanav_trl.learn.models import _atomic_write, save_actor
+from fanav_trl.learn.models import save_actor
 from fanav_trl.learn.run import (
     CKPT_FORMAT,
     RESUME_NEUTRAL,
@@ -327,7 +328,7 @@ def _save_checkpoint(run: Run, run_dir: Path, step: int, extra: dict | None = No
     sd = run.state_dict(step)
     if extra:
         sd.update(extra)
-    _atomic_write(path, lambda tmp: torch.save(sd, tmp))
+    atomic_write(path, lambda tmp: torch.save(sd, tmp))
     save_actor(run.actor, run_dir / "actors" / f"actor_{step:08d}.pt", metadata=_actor_meta(run, step))
     for _, old in _checkpoints(run_dir)[: -run.cfg.keep_checkpoints]:
         old.unlink(missing_ok=True)
@@ -372,7 +373,7 @@ def open_run(cfg: TrainConfig, data) -> OpenedRun:
             raise ValueError(f"{run_dir} holds a run with other settings ({'; '.join(diff)}); use another run_dir")
     run = Run(cfg, data, device)
     run_dir.mkdir(parents=True, exist_ok=True)
-    _atomic_write(cfg_path, lambda tmp: Path(tmp).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n"))
+    atomic_write(cfg_path, lambda tmp: Path(tmp).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n"))
     start, last_good, sd = 0, None, None
     ckpts = _checkpoints(run_dir)
     if ckpts:
