@@ -254,7 +254,7 @@ def test_bf16_tracks_fp32_or_refuses_clearly(data, monkeypatch):
         with pytest.raises(RuntimeError, match="precision='fp32'"):
             check_precision("bf16", "cpu")
     # a CPU without bf16 gets a one-line error naming the fix
-    monkeypatch.setattr(fused, "_cpu_flags", lambda: {"avx2"})
+    monkeypatch.setattr(fused.platform, "cpu_flags", lambda: {"avx2"})
     with pytest.raises(RuntimeError) as err:
         check_precision("bf16", "cpu")
     assert "fp32" in str(err.value) and "avx512_bf16" in str(err.value) and "\n" not in str(err.value)
