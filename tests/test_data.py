@@ -397,7 +397,7 @@ def test_not_enough_disk(tmp_path, toy_batches, monkeypatch):
     with pytest.raises(DatasetError) as ei:
         w.add(eps[0])
     msg = _one_line(ei)
-    row_bytes = D._row_bytes(D._layout(w._row_template(eps[0].data)))
+    row_bytes = D.row_bytes(D.row_layout(w._row_template(eps[0].data)))
     assert f"need {1200 * row_bytes} bytes" in msg and "1000 bytes free" in msg
     assert not (tmp_path / "ds" / "exp").exists()  # nothing allocated
     w.close()

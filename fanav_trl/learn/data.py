@@ -82,6 +82,8 @@ __all__ = [
     "episode_slices",
     "check_dataset",
     "library_versions",
+    "row_layout",
+    "row_bytes",
 ]
 
 SCHEMA = "fanav_trl.dataset"
@@ -384,7 +386,8 @@ def _write_json(path: Path, obj: dict, durable: bool = True) -> None:
     atomic_write(path, lambda tmp: Path(tmp).write_text(text), durable=durable)
 
 
-def _layout(td: TensorDictBase) -> dict[str, dict]:
+def row_layout(td: TensorDictBase) -> dict[str, dict]:
+    """Per key of ``td`` (nested keys joined as in metadata.json), the row shape and dtype."""
     out = {}
     for k in td.keys(include_nested=True, leaves_only=True):
         v = td.get(k)
@@ -392,7 +395,8 @@ def _layout(td: TensorDictBase) -> dict[str, dict]:
     return out
 
 
-def _row_bytes(layout: dict[str, dict]) -> int:
+def row_bytes(layout: dict[str, dict]) -> int:
+    """Bytes one row of :func:`row_layout` ``layout`` takes in the memmaps."""
     total = 0
     for spec in layout.values():
         n = 1
@@ -523,7 +527,7 @@ class DatasetWriter:
         """Allocate the three memmaps from an example row layout (a ``[L]`` TensorDict in the row
         layout, e.g. ``Episode.data`` plus ``episode``), after checking free disk space."""
         if self._stores is not None:
-            lay = _layout(self._row_template(example))
+            lay = row_layout(self._row_template(example))
             if lay != self.meta["layout"]:
                 raise DatasetError(
                     f"rows do not match the layout stored in {self.path}/metadata.json "
@@ -531,14 +535,14 @@ class DatasetWriter:
                 )
             return
         tmpl = self._row_template(example)
-        lay = _layout(tmpl)
+        lay = row_layout(tmpl)
         rows = sum(self.capacity.values())
-        need = rows * _row_bytes(lay)
+        need = rows * row_bytes(lay)
         free = shutil.disk_usage(self.path).free
         if need > free:
             raise DatasetError(
                 f"not enough disk space for the dataset memmaps in {self.path}: need {need} bytes "
-                f"({rows} rows x {_row_bytes(lay)} B), {free} bytes free; free space, pick another "
+                f"({rows} rows x {row_bytes(lay)} B), {free} bytes free; free space, pick another "
                 "folder or lower the target"
             )
         for o in OUTCOMES:
