@@ -18,6 +18,7 @@ _EXPORTS = {
     "RatioReplayBuffer": "fanav_trl.learn.buffers",
     "FailureAwareIQLLoss": "fanav_trl.learn.losses",
     "load_dataset": "fanav_trl.learn.data",
+    "export_minari": "fanav_trl.minari_export",
     "Evaluator": "fanav_trl.evaluate",
     "distill_demonstrator": "fanav_trl.demonstrator",
 }
