@@ -1,0 +1,36 @@
+out: runs/rl_policy
+results: results/rl_policy
+scenario: SEnv1
+robot: turtlebot
+demonstrator: results/demonstrator/demonstrator.pt
+hidden:
+- 256
+- 256
+critic_hidden:
+- 256
+- 256
+lidar_bins: 36
+init_scale: 0.3
+frames: 360000
+num_envs: 8
+steps_per_batch: 16
+warmup_frames: 10000
+critic_warmup: 20000
+utd: 0.5
+batch_size: 256
+buffer_size: 1000000
+gamma: 0.99
+tau: 0.005
+actor_lr: 3.0e-05
+critic_lr: 0.0003
+alpha_lr: 0.0003
+alpha_init: 0.001
+max_alpha: 1.0
+fixed_alpha: false
+bc_weight: 10.0
+target_entropy: warm
+eval_every: 20000
+val_tasks: 100
+stoch_episodes: 100
+seed: 0
+threads: 1
