@@ -17,6 +17,8 @@ ReLU MLPs, batch 256, twin Q), and each includes its own batch sampling:
 (b)  the fused single-run update (:mod:`fanav_trl.learn.fused`), float32 and bf16 matmuls;
 (c)  K runs stacked (K from ``ks``; aggregate updates/s = K x steps/s), float32 and bf16;
 (d)  d3rlpy's IQL (``fit`` on the same rows) if d3rlpy is importable, else the reason it is skipped.
+(e)  K IQL-CA runs (the first K of ``ks``) through ``torch.func.stack_module_state`` +
+     ``vmap(grad(functional_call))``, with autograd instead of the fused update's hand-written phases.
 
 Each row is measured in ``rounds`` short rounds of ``seconds`` each, interleaved with the other rows
 (so load changes on a shared machine hit all rows alike); the median round is reported, as
@@ -211,6 +213,86 @@ def fused_protocol(data, device, precision, compile_=False, seeds=5):
     return step, len(iql) + len(bc), sum(eng.flops_per_step(BATCH) for eng, _ in parts)
 
 
+def vmap_stack(data, device, k):
+    """K IQL-CA runs through ``torch.func``: ``stack_module_state`` over plain ``nn.Sequential`` MLPs
+    of the same sizes, and per loss one ``vmap(grad(...))`` of a ``functional_call`` loss (twin Q as a
+    nested vmap), foreach Adam on the stacked parameters, the fused sampler's batches: the same
+    Algorithm-1 step as (c), with autograd instead of the hand-written phases (the design
+    ``fanav_trl.learn.fused`` does not take; this row shows what it would cost)."""
+    import copy
+
+    from torch.func import functional_call, grad, stack_module_state, vmap
+
+    cfgs = [TrainConfig(method="iql_ca", seed=i, progress=False, device=str(device)) for i in range(k)]
+    runs = [Run(c, data, device) for c in cfgs]
+    sampler = F.StackedSampler.from_runs(runs, F.FusedData.from_run(runs[0]))
+    A = runs[0].act_dim
+
+    def mlp(n_in, n_out):
+        h = HIDDEN
+        return torch.nn.Sequential(
+            torch.nn.Linear(n_in, h[0]), torch.nn.ReLU(), torch.nn.Linear(h[0], h[1]), torch.nn.ReLU(),
+            torch.nn.Linear(h[1], n_out),
+        ).to(device)
+
+    torch.manual_seed(0)
+    nets = {"actor": [mlp(OBS, 2 * A) for _ in range(k)], "value": [mlp(OBS, 1) for _ in range(k)],
+            "q": [mlp(OBS + A, 1) for _ in range(2 * k)]}  # fmt: skip
+    params = {n: {m: t.detach() for m, t in stack_module_state(ms)[0].items()} for n, ms in nets.items()}
+    params["q"] = {n: t.reshape(k, 2, *t.shape[1:]).clone() for n, t in params["q"].items()}
+    q_target = {n: t.detach().clone() for n, t in params["q"].items()}
+    base = {n: copy.deepcopy(ms[0]).to("meta") for n, ms in nets.items()}
+    opts = {n: torch.optim.Adam(list(p.values()), lr=3e-4, foreach=True) for n, p in params.items()}
+
+    def call(name, p, x):
+        return functional_call(base[name], p, (x,))
+
+    def twin(p, sa):  # [2, B]
+        return vmap(lambda pj: call("q", pj, sa).squeeze(-1))(p)
+
+    def value_loss(pv, tq, obs):
+        diff = tq - call("value", pv, obs).squeeze(-1)
+        w = torch.where(diff > 0, 0.7, 0.3)
+        return (w * diff.square()).mean()
+
+    def q_loss(pq, sa, target):
+        return (twin(pq, sa) - target).square().mean(-1).sum()
+
+    def actor_loss(pa, obs, u, logdet, adv, mask):
+        out = call("actor", pa, obs)
+        loc, scale = out[..., :A], torch.nn.functional.softplus(out[..., A:]) + 1e-4
+        logp = (-0.5 * ((u - loc) / scale).square() - scale.log() - 0.9189385).sum(-1) - logdet
+        wm = torch.exp(adv).clamp_max(100.0) * mask
+        return -(wm * logp).sum() / mask.sum().clamp_min(1.0)
+
+    g_value, g_q, g_actor = (vmap(grad(f)) for f in (value_loss, q_loss, actor_loss))
+
+    def apply(name, grads):
+        for n, t in params[name].items():
+            t.grad = grads[n]
+        opts[name].step()
+
+    def step():
+        mix, act = sampler.sample()
+        with torch.no_grad():
+            tq = vmap(twin)(q_target, mix.sa).amin(1)
+        apply("value", g_value(params["value"], tq, mix.obs))
+        with torch.no_grad():
+            v_next = vmap(lambda p, x: call("value", p, x).squeeze(-1))(params["value"], mix.next_obs)
+            target = mix.reward + 0.99 * mix.not_term * v_next
+        apply("q", g_q(params["q"], mix.sa, target))
+        with torch.no_grad():
+            torch._foreach_lerp_(list(q_target.values()), list(params["q"].values()), 0.005)
+            adv = vmap(twin)(q_target, act.sa).amin(1) - vmap(lambda p, x: call("value", p, x).squeeze(-1))(
+                params["value"], act.obs
+            )
+        apply("actor", g_actor(params["actor"], act.obs, act.u, act.logdet, adv, act.is_exp.float()))
+        return {"loss": target}
+
+    eng = F.StackedIQL.from_runs(runs)
+    return step, k, eng.flops_per_step(BATCH)
+
+
 def d3rlpy_iql(data, steps):
     try:
         import d3rlpy
@@ -349,6 +431,8 @@ def main(argv=None):
             rows[f"(c)  K={k} stacked, {p}"] = fused_stack(data, device, k, p)
     for p in precisions:
         rows[f"(c)  protocol 15 IQL + 5 BC, {p}"] = fused_protocol(data, device, p)
+    for k in o["ks"][:1]:
+        rows[f"(e)  K={k} torch.func vmap(grad), fp32"] = vmap_stack(data, device, k)
     compile_notes = []
     if o["compile"]:  # compiled variants of the single run and of the largest stack
         for k, p in [(1, "fp32")] + [(1, "bf16"), (max(o["ks"], default=1), "bf16"), ("protocol", "bf16")] * bf16_ok:

@@ -42,12 +42,13 @@ How it works:
   ``floor(rho B) + Bernoulli(frac)`` collision rows, exp rows first, ``is_exp`` from the source).
 
 Why not ``torch.func.stack_module_state`` + ``vmap(grad(functional_call))``: that stacks the
-parameters the same way but still builds an autograd graph per step (saved tensors, dtype round
-trips, one ``grad`` transform per loss) around ``functional_call`` of TorchRL's TensorDict
-modules; the hand-written phases need neither and are plain tensor functions that
-``torch.compile`` can fuse. No benchmark row measures the
-``vmap`` variant yet (``bench/train_throughput.py`` times TorchRL's own IQL update, the reference
-update and the fused stacks).
+parameters the same way, but each step still runs autograd (saved tensors, one ``grad`` transform
+per loss, a nested vmap for the twin Q) around ``functional_call`` of ``nn.Module`` s, and it would
+have to rebuild what the hand-written phases carry: per-layer matmul dtypes (bf16 hidden layers with
+float32 master weights and thin float32 layers), a V forward shared by the TD target and the
+actor's baseline, and plain tensor functions that ``torch.compile`` fuses around the batched matmuls.
+``bench/train_throughput.py`` times that design on the same batches (row ``(e)``, float32, eager)
+next to the fused stacks (rows ``(c)``); compare them in one run of it.
 
 ``precision="bf16"`` runs the matmuls in bfloat16 (inputs and weights cast per pass, float32
 accumulation; master weights, biases, optimizer state, losses and targets stay float32), except the
