@@ -43,6 +43,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from fanav_trl.keys import ACTION, OBSERVATION
+from fanav_trl.learn.methods import METHODS
 from fanav_trl.learn.models import make_actor, make_qvalue, make_value
 from fanav_trl.learn.training import CKPT_FORMAT, TrainConfig
 
@@ -246,7 +247,7 @@ def load_run(run_dir: str | os.PathLike, step: int | None = None) -> RunModels:
     actor.load_state_dict(_sub(loss, "actor_network_params."))
     out = RunModels(run_dir=run_dir, path=path, step=int(sd["step"]), method=str(sd["method"]), seed=int(cfg.seed),
                     config=cfg, obs_dim=obs_dim, actor=_frozen(actor))  # fmt: skip
-    if out.method == "bc":
+    if not METHODS[out.method].has_critic:
         return out
     act_dim = len(cfg.action_low)
     value = make_value(obs_dim, cfg.hidden)
