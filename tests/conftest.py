@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
@@ -12,6 +14,19 @@ from fanav_trl.sim.scenario import load_robot, load_scenario
 torch.set_num_threads(1)
 
 DATA = Path(__file__).resolve().parent / "data"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_script(relpath: str, name: str):
+    """Import a recipe or bench script (``"recipes/collect.py"``) as module ``name`` (registered in
+    ``sys.modules`` so its dataclasses resolve; its folder on ``sys.path`` for its sibling imports)."""
+    path = ROOT / relpath
+    sys.path.insert(0, str(path.parent))
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
 
 
 @pytest.fixture(scope="session")

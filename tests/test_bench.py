@@ -1,19 +1,12 @@
 """The training profile benchmark runs and accounts for its step (numbers, not speed, are checked)."""
 
-import importlib.util
 import re
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import load_script
 
 
 def _load(name):
-    sys.path.insert(0, str(ROOT / "bench"))
-    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script(f"bench/{name}.py", name)
 
 
 def test_train_profile_categories_add_up_to_the_profiled_step(capsys):

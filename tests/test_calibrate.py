@@ -4,16 +4,15 @@ NavEnv's random tasks, and the calibration file's use by a collection."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import shutil
-import sys
 import tempfile
 from pathlib import Path
 
 import pytest
 import torch
+from conftest import load_script
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
@@ -21,10 +20,7 @@ from fanav_trl.demonstrator import NoiseConfig, NoisyPolicy
 from fanav_trl.learn.models import make_actor
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("collect_recipe", ROOT / "recipes" / "collect.py")
-collect = importlib.util.module_from_spec(_spec)
-sys.modules["collect_recipe"] = collect
-_spec.loader.exec_module(collect)
+collect = load_script("recipes/collect.py", "collect_recipe")
 
 LOW, HIGH = [0.0, -math.pi / 2], [0.5, math.pi / 2]
 DEMO = ROOT / "results" / "demonstrator" / "demonstrator.pt"

@@ -3,7 +3,6 @@ its integrity, a SIGKILL mid-run + resume that yields the same dataset row for r
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import os
@@ -18,14 +17,12 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import load_script
 
 from fanav_trl.learn.data import OUTCOMES, check_dataset, episode_slices, load_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("collect_recipe", ROOT / "recipes" / "collect.py")
-collect = importlib.util.module_from_spec(_spec)
-sys.modules["collect_recipe"] = collect
-_spec.loader.exec_module(collect)
+collect = load_script("recipes/collect.py", "collect_recipe")
 
 # small: batches of 4 envs x 25 steps, segments of 300 frames, 800 target rows (720 : 80); the clean
 # PlannerExpert with near-miss injection (the collection before issue 12, now explicit settings)

@@ -3,16 +3,13 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+from conftest import load_script
 
-ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("paired_validation", ROOT / "recipes" / "paired_validation.py")
-pv = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(pv)
+pv = load_script("recipes/paired_validation.py", "paired_validation")
 
 
 def _folder(path: Path, success_per_seed: list[list[bool]], collision_per_seed: list[list[bool]]) -> Path:

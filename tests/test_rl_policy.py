@@ -9,7 +9,6 @@ of them Q-only; 4 validation tasks and 4 random tasks per eval.  So a 400-frame 
 from __future__ import annotations
 
 import csv
-import importlib.util
 import math
 import subprocess
 import sys
@@ -18,6 +17,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from conftest import load_script
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -26,10 +26,7 @@ from fanav_trl.evaluate import Evaluator
 from fanav_trl.learn.models import load_actor
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("rl_policy_recipe", ROOT / "recipes" / "rl_policy.py")
-rl = importlib.util.module_from_spec(_spec)
-sys.modules["rl_policy_recipe"] = rl  # dataclasses resolve their module
-_spec.loader.exec_module(rl)
+rl = load_script("recipes/rl_policy.py", "rl_policy_recipe")
 
 DEMO = ROOT / "results" / "demonstrator" / "demonstrator.pt"
 TINY = ["num_envs=2", "steps_per_batch=25", "warmup_frames=100", "critic_warmup=20", "utd=0.5", "batch_size=32",
