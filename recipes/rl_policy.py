@@ -109,7 +109,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -129,6 +128,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E4
 from torchrl.objectives import SACLoss, SoftUpdate  # noqa: E402
 
 from fanav_trl.evaluate import Evaluator  # noqa: E402
+from fanav_trl.files import atomic_write  # noqa: E402
 from fanav_trl.learn.models import load_actor, make_actor, make_qvalue, save_actor  # noqa: E402
 from fanav_trl.sim.env import NavEnv  # noqa: E402
 
@@ -381,22 +381,6 @@ class Evaluation:
 
 
 # -- files -----------------------------------------------------------------------------------------
-def atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_curve(path: Path, history: list[dict]) -> None:
     def w(tmp):
         with open(tmp, "w", newline="") as f:
