@@ -1,10 +1,13 @@
 # What one sitting (about 1.5 h) of the 2-core machine allows, with the paper's dataset.
 #   python recipes/compare.py budget=session dataset=data/SEnv1_200k
 # Costs measured here (idle 2-core machine, Dec 2026):
-#   data: recipes/collect.py's 200k rows (9:1) from the LiDAR demonstrator take ~31 min (workers=2);
-#     pass dataset=data/SEnv1_200k to reuse them (else they are collected into data/compare_...);
+#   data: recipes/collect.py's default 200k rows (the demonstrator's own stochastic episodes, 9:1, no
+#     injection) took 1122 s with one worker (results/datasets/SEnv1_200k_own/); pass dataset=<folder>
+#     to reuse a collection (else it is collected into data/compare_...); results/session/ used the
+#     former default, data/SEnv1_200k (deterministic mean actions + near-miss injection, ~31 min, 2 workers);
 #   BC alone on those rows: 67 / 82 / 84 % success on SEnv1's 100 validation tasks after
-#     10k / 20k / 40k updates (data policy: 89 %), so 30k updates make a credible baseline;
+#     10k / 20k / 40k updates on the former dataset (data policy: 89 %), so 30k updates make a credible
+#     baseline;
 #   training: 15 IQL runs side by side (bf16, torch.compile) + 5 BC runs side by side;
 #   evaluation: every final actor once on 3 x 50 tasks of each room, two policies at a time.
 description: >-
