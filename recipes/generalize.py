@@ -40,7 +40,7 @@ import torch
 
 from fanav_trl.evaluate import Evaluator, find_checkpoints, load_policy
 from fanav_trl.sim.procgen import RoomSpec, generate_suite
-from fanav_trl.sim.roomstats import RoomGeometry
+from fanav_trl.sim.roomstats import obstacle_share
 from fanav_trl.sim.scenario import suite_rooms
 from fanav_trl.stats import rate_interval
 
@@ -104,7 +104,7 @@ def main(argv=None) -> int:
     spec = RoomSpec(width=cfg.size, height=cfg.size, gap=cfg.gap, n_tasks=cfg.tasks)
     t0 = time.time()
     suite = generate_suite(cfg.densities, cfg.rooms, spec=spec, seed=cfg.suite_seed)
-    rooms_info = [{"density": d, "name": sc.name, "obstacle_share": float((RoomGeometry(sc).sdf < 0).mean())}
+    rooms_info = [{"density": d, "name": sc.name, "obstacle_share": obstacle_share(sc)}
                   for d, scs in suite.items() for sc in scs]
     print(f"built {sum(len(v) for v in suite.values())} procedural rooms in {time.time() - t0:.1f} s", flush=True)
     steps = cfg.max_steps or None

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from fanav_trl.sim.roomstats import RoomGeometry, partitions_crossed, room_stats, task_stats
+from fanav_trl.sim.roomstats import RoomGeometry, obstacle_share, partitions_crossed, room_stats, task_stats
 from fanav_trl.sim.scenario import Box, Cylinder, Scenario, ScenarioError, Task, load_scenario
 
 
@@ -58,6 +58,7 @@ def test_obstacle_share_counts_boxes_and_walls_on_the_floor():
     sc = _room(10.0, 10.0, boxes=[Box(3.0, 5.0, 2.0, 5.0)])  # 10 m^2 of 100
     summary, _ = room_stats(sc, [Task(6.0, 1.0, 0.0, 6.0, 9.0)])
     assert summary.obstacle_share == pytest.approx(0.10, abs=1e-9)
+    assert obstacle_share(sc) == summary.obstacle_share
     with_cylinder = _room(10.0, 10.0, cylinders=[Cylinder(5.0, 5.0, 1.0)])
     summary, _ = room_stats(with_cylinder, [Task(1.0, 1.0, 0.0, 9.0, 1.0)])
     assert summary.obstacle_share == pytest.approx(math.pi / 100, abs=0.002)

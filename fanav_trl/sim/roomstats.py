@@ -42,7 +42,8 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 from fanav_trl.sim.scenario import Scenario, ScenarioError, Task
 
-__all__ = ["RoomGeometry", "TaskStats", "RoomStats", "task_stats", "room_stats", "partitions_crossed"]
+__all__ = ["RoomGeometry", "TaskStats", "RoomStats", "task_stats", "room_stats", "partitions_crossed",
+           "obstacle_share"]
 
 _COS_BETWEEN = math.cos(math.radians(120.0))  # a point is in a passage when its two sides are >= 120 deg apart
 
@@ -230,6 +231,17 @@ class RoomGeometry:
         ix = np.clip((pts[:, 0] / self.resolution).astype(int), 0, nx - 1)
         iy = np.clip((pts[:, 1] / self.resolution).astype(int), 0, ny - 1)
         return field[ix, iy]
+
+
+def obstacle_share(scenario: Scenario, resolution: float = 0.05) -> float:
+    """Share of the floor covered by obstacles: cell centres of a ``resolution`` grid inside one.
+
+    The same number as :func:`room_stats`' ``obstacle_share``, without building paths or passages.
+    """
+    nx = max(2, int(math.ceil(scenario.width / resolution - 1e-9)))
+    ny = max(2, int(math.ceil(scenario.height / resolution - 1e-9)))
+    cx, cy = (np.arange(nx) + 0.5) * resolution, (np.arange(ny) + 0.5) * resolution
+    return float((scenario.signed_distance(np.stack(np.meshgrid(cx, cy, indexing="ij"), -1)) < 0).mean())
 
 
 def partitions_crossed(scenario: Scenario, task: Task) -> int:
