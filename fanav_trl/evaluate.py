@@ -461,9 +461,8 @@ def evaluate_checkpoints(paths: Sequence[str | Path], *, workers: int = 1, **eva
 
 
 def _cache_key(path: Path, kwargs: dict) -> str:
-    st = path.stat()
-    raw = json.dumps({"p": str(path.resolve()), "size": st.st_size, "mtime": st.st_mtime_ns, "kw": kwargs},
-                     sort_keys=True, default=str)
+    content = hashlib.sha1(path.read_bytes()).hexdigest()
+    raw = json.dumps({"sha1": content, "kw": kwargs}, sort_keys=True, default=str)
     return hashlib.sha1(raw.encode()).hexdigest()[:16]
 
 
@@ -472,8 +471,9 @@ def evaluate_cached(paths: Sequence[str | Path], *, workers: int = 1, **evaluato
 
     The result of ``<dir>/<stem>.pt`` goes to ``<dir>/<stem>.eval_<key>.json``
     (:meth:`EvalResult.to_json` with trajectories, written atomically); ``key`` hashes the file's
-    resolved path, size and modification time and the evaluator settings, so an identical later call
-    reads it instead of evaluating, and a rewritten actor or another setting evaluates afresh.
+    bytes and the evaluator settings, so an identical later call reads it instead of evaluating (in
+    any clone, on any machine: the key holds no path or time), and an actor with other weights or
+    another setting evaluates afresh.
     Policies are evaluated ``workers`` at a time (one at a time by default), so a killed run keeps
     every finished evaluation.
     """

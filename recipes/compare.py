@@ -41,13 +41,20 @@ Pipeline (every stage resumes: rerun the same command after a kill):
    * ``paired.csv`` / ``paired.md`` -- per-task paired differences of each method against BC and
      against IQL-SO (SR and CR, percentage points) with 95% bootstrap intervals over seeds and tasks;
    * ``actors/<method>_seed<s>.pt`` -- each selected policy (weights only, the format of
-     ``fanav_trl.learn.models.save_actor``; rewritten only when it changes) and ``actors/README.md``
-     (which step each is, a loader example);
+     ``fanav_trl.learn.models.save_actor``; rewritten only when it changes; the evaluation runs these
+     files), ``actors/README.md`` (which step each is, a loader example) and ``actors/selection.json``
+     (step, validation rates, SHA-1 and the fingerprint of dataset content + settings, ``fanav_trl.publish``);
    * ``fig5_<room>.png`` -- the Fig.-5-style figure: one panel per method (its first seed) in SEnv3,
      every task's trajectory with start, goal, success, crash and timeout markers;
    * ``episodes.json`` (every episode's outcome, steps, path length, clearance per method and seed),
      ``summary.json`` (dataset counts, selection, timings, BC-vs-demonstrator check),
      ``config.yaml`` (the resolved settings) and ``command.txt`` (the exact command).
+
+**Sittings.** A run published in ``actors/`` with the same fingerprint is not trained or selected again,
+on any machine: ``methods=iql_ca``, then ``methods=bc,iql_ca``, ... builds the comparison method by method
+over several sittings (each adds its runs; ``summary.json`` lists every sitting's runs and timings), and
+a new clone with the committed actors and the dataset collected again by its command evaluates them
+without retraining.
 
 ``mode=sweep`` trains IQL-CA for every ``sweep.ratios`` value (``natural`` = D_col's share of the
 data) and evaluates the final actors on *validation* tasks only, writing ``sweep.csv``, ``sweep.md``
@@ -80,15 +87,13 @@ from omegaconf import OmegaConf
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fanav_trl import report  # noqa: E402
+from fanav_trl import publish, report  # noqa: E402
 from fanav_trl.config import merge_config  # noqa: E402
 from fanav_trl.cputime import cpu_times, steal_share  # noqa: E402
 from fanav_trl.evaluate import Evaluator  # noqa: E402
-from fanav_trl.files import atomic_write  # noqa: E402
 from fanav_trl.launch import LaunchError, RaySettings, evaluate_all, make_launcher, train_runs  # noqa: E402
 from fanav_trl.learn.fused import retain_freed_memory  # noqa: E402
 from fanav_trl.learn.methods import METHODS  # noqa: E402
-from fanav_trl.learn.runfolder import copy_actor  # noqa: E402
 from fanav_trl.plots import result_panels, save_method_panels, save_sweep_figure  # noqa: E402
 
 CONFIGS = Path(__file__).resolve().parent / "configs"  # budget=<name> reads configs/compare_<name>.yaml
@@ -239,16 +244,42 @@ def run_root_of(cfg: dict, dataset: str) -> Path:
     return Path(f"runs/compare_{Path(cfg['name']).name}_{_tag(str(Path(dataset).resolve()), train, cfg['robot'])}")
 
 
+def fingerprint(cfg: dict, dataset: str) -> dict:
+    """What a published actor must have been produced by to be reused (:mod:`fanav_trl.publish`): the
+    dataset's content, the training settings of the run folder's hash plus ``steps``, the robot and the
+    selection rule."""
+    skip = ("progress", "num_threads", "log_every", "device")
+    train = {k: v for k, v in cfg["train"].items() if k not in skip}
+    train["precision"] = resolve_precision(train["precision"], cfg["train"]["device"])
+    return {"dataset": publish.dataset_fingerprint(dataset), "train": train, "robot": cfg["robot"],
+            "select": {k: cfg[k] for k in ("select", "select_rooms", "select_tasks", "select_every")}}
+
+
+def data_path(cfg: dict) -> str:
+    """``dataset``, or the folder a collection with the ``collect`` settings goes to."""
+    tag = _tag(cfg["collect"], cfg["robot"])
+    return cfg["dataset"] or cfg["data_dir"] or f"data/compare_{Path(cfg['name']).name}_{tag}"
+
+
+def published_runs_of(argv: list[str]) -> dict:
+    """``{(method, seed): (actor file, step, validation)}``: the runs of ``compare.py <argv>`` already
+    published in its results folder with its settings and dataset (:func:`fanav_trl.publish.published_runs`)."""
+    cfg = load_config(argv)
+    return _ours(cfg, publish.published_runs(results_folder(cfg), fingerprint(cfg, data_path(cfg))))
+
+
+def _ours(cfg: dict, runs: dict) -> dict:
+    return {(m, s): v for (m, s), v in runs.items() if m in cfg["methods"] and s in cfg["seeds"]}
+
+
 def stage_data(cfg: dict) -> tuple[str, dict]:
     """The dataset folder (reused or collected) and its metadata."""
-    if cfg["dataset"]:
-        path = cfg["dataset"]
-    else:
+    path = data_path(cfg)
+    if not cfg["dataset"]:
         from fanav_trl.collect import CollectConfig, run
 
         c = cfg["collect"]
         demonstrator = next((p for p in cfg["demonstrator"] if Path(p).is_file()), cfg["demonstrator"][0])
-        path = cfg["data_dir"] or f"data/compare_{Path(cfg['name']).name}_{_tag(c, cfg['robot'])}"
         run(CollectConfig(out=path, robot=cfg["robot"], demonstrator=demonstrator,  # the section: its fields
                           **{**c, "noise_std": tuple(c["noise_std"])}))
     if not (Path(path) / "metadata.json").is_file():
@@ -287,6 +318,8 @@ def stage_train(cfg: dict, dataset: str, jobs, data=None, launcher=None) -> dict
     data order, targets and optimizer); ``fused`` / ``reference`` train the runs one after another with
     the fused or the reference (stock ``IQLLoss``) update.  ``launcher=ray``: each stack (or run) is a
     Ray task (:func:`fanav_trl.launch.train_runs`)."""
+    if not jobs:
+        return {"runs": {}, "seconds": {}}
     t0 = time.time()
     cfgs = [dataclasses.replace(train_config(cfg, m, dataset, "", **over), run_dir=str(d)) for _, m, d, over in jobs]
     stack = cfg["train"]["engine"] == "stack"
@@ -338,57 +371,6 @@ def stage_select(cfg: dict, runs: dict, launcher=None) -> tuple[dict, int]:
     return chosen, episodes
 
 
-ACTORS_README = """# Selected actors of `{name}` ({rule})
-
-Weights only: `torch.load(path, weights_only=True)` gives `format`, `config` (obs_dim, action bounds,
-hidden sizes; metadata: method, seed, step) and `state_dict`.  Robot `{robot}`.
-
-| file | method | seed | step |
-|---|---|---|---|
-{rows}
-
-```python
-import torch
-from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-from fanav_trl.learn.models import load_actor
-from fanav_trl.sim.env import NavEnv
-
-actor = load_actor("{example}").eval()  # weights_only inside: no code is unpickled
-env = NavEnv("SEnv1", robot="{robot}", num_envs=4, seed=0)  # one batched step of 4 robots
-with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-    td = env.step(actor(env.reset()))
-print(td["action"], td["next", "reward"].squeeze(-1))
-```
-
-The paper's evaluation: `python recipes/evaluate.py {example}` (3 trials x 50 tasks per room), or
-`fanav_trl.Evaluator(scenarios=["SEnv1", "SEnv2", "SEnv3"], trials=3, tasks=50)(actor).rates`.
-"""
-
-
-def save_actors(folder: Path, cfg: dict, chosen: dict) -> dict:
-    """``actors/<method>_seed<s>.pt`` (a copy of each selected actor file, written only when it changed;
-    other ``*.pt`` there kept, never deleted) and ``actors/README.md``; returns ``{file: (method, seed, step)}``."""
-    import torch
-
-    out = folder / "actors"
-    files = {f"{m}_seed{s}.pt": (m, s, st, p) for m, per in chosen.items() for s, (p, st, _) in per.items()}
-    stale = sorted(q.name for q in out.glob("*.pt") if q.name not in files)  # kept: never delete published actors
-    if stale:
-        print(f"[compare] {out} also holds {', '.join(stale)} from another configuration (kept; not in its README)")
-    for name, (m, s, st, p) in files.items():
-        copy_actor(p, out / name)
-        if st is None:  # the final actor: its step from the file
-            files[name] = (m, s, torch.load(out / name, weights_only=True)["config"]["metadata"]["step"], p)
-    rule = "final actors" if cfg["select"] == "final" else f"selected on validation tasks of {cfg['select_rooms']}"
-    rel = lambda p: p.relative_to(ROOT) if p.is_relative_to(ROOT) else p  # noqa: E731
-    rows = "\n".join(f"| `{n}` | {METHODS[m].display} | {s} | {st} |" for n, (m, s, st, _) in files.items())
-    text = ACTORS_README.format(name=Path(cfg["name"]).name, rule=rule, robot=cfg["robot"], rows=rows,
-                                example=rel(out / next(n for n, v in files.items() if v[0] == cfg["methods"][-1])))
-    atomic_write(out / "README.md", lambda tmp: Path(tmp).write_text(text), durable=False)
-    return {n: v[:3] for n, v in files.items()}
-
-
 def stage_eval(cfg: dict, chosen: dict, launcher=None) -> dict:
     """``{method: [EvalResult per seed]}`` on the evaluation trials (each policy once)."""
     flat = [(m, p) for m, per in chosen.items() for (p, _, _) in per.values()]
@@ -414,10 +396,14 @@ def save_figure(folder: Path, cfg: dict, evals: dict) -> Path | None:
 
 
 # ---------------------------------------------------------------------------------------- runs
+def results_folder(cfg: dict) -> Path:
+    return ROOT / "results" / cfg["name"] if not Path(cfg["name"]).is_absolute() else Path(cfg["name"])
+
+
 def _prepare(cfg: dict, argv: list[str], prefix: str = "") -> Path:
     """``results/<name>/`` with the resolved settings and the command; ``prefix`` keeps a sweep's
     ``sweep_config.yaml`` / ``sweep_command.txt`` apart from the comparison's files in the same folder."""
-    folder = ROOT / "results" / cfg["name"] if not Path(cfg["name"]).is_absolute() else Path(cfg["name"])
+    folder = results_folder(cfg)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / f"{prefix}config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     cmd = "python recipes/compare.py " + " ".join(shlex.quote(a) for a in argv)
@@ -446,13 +432,24 @@ def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
     dataset, meta = _timed(timings, "data_s", stage_data, cfg)
     from fanav_trl.learn.data import load_dataset
 
-    data = load_dataset(dataset)
-    tr = _timed(timings, "train_s", stage_train, cfg, dataset, compare_jobs(cfg, run_root_of(cfg, dataset)),
-                data=data, launcher=launcher)
+    fp = fingerprint(cfg, dataset)
+    published = _ours(cfg, publish.published_runs(folder, fp))  # an earlier sitting's selection: not trained again
+    jobs = [j for j in compare_jobs(cfg, run_root_of(cfg, dataset)) if j[0] not in published]
+    if published:
+        print(f"[compare] {len(published)} run(s) published in {folder / 'actors'} with these settings and dataset: "
+              f"{', '.join(f'{METHODS[m].display} seed {s}' for m, s in published)} (evaluated, not trained again)")
+    data = load_dataset(dataset) if jobs else None
+    tr = _timed(timings, "train_s", stage_train, cfg, dataset, jobs, data=data, launcher=launcher)
     timings["train_s_per_method"] = tr["seconds"]
     runs = {m: {s: r.run_dir for (m2, s), r in tr["runs"].items() if m2 == m} for m in cfg["methods"]}
     chosen, select_episodes = _timed(timings, "select_s", stage_select, cfg, runs, launcher=launcher)
-    actors = save_actors(folder, cfg, chosen)
+    chosen = {m: {s: published.get((m, s)) or chosen[m][s] for s in cfg["seeds"]} for m in cfg["methods"]}
+    rule = "final actors" if cfg["select"] == "final" else f"selected on validation tasks of {cfg['select_rooms']}"
+    actors = publish.save_actors(folder, chosen, fp, name=Path(cfg["name"]).name, rule=rule, robot=cfg["robot"],
+                                 display=lambda m: METHODS[m].display, root=ROOT)
+    # the evaluation runs the published files (their caches sit beside them, wherever they were trained)
+    chosen = {m: {s: (folder / "actors" / f"{m}_seed{s}.pt", st, v) for s, (_, st, v) in per.items()}
+              for m, per in chosen.items()}
     evals = _timed(timings, "eval_s", stage_eval, cfg, chosen, launcher=launcher)
 
     rooms = list(next(iter(evals.values()))[0].episodes)  # room names (the config may hold paths)
@@ -466,6 +463,10 @@ def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
     bc_check = report.bc_check(ours, demo_sr) if "bc" in evals else None
     (folder / "episodes.json").write_text(json.dumps(report.episodes_json(evals, cfg["seeds"], rooms)))
     timings["total_s"] = round(time.time() - t_start, 1)
+    sittings = [x for x in _previous_sittings(folder) if x.get("fingerprint") == publish.digest(fp)] + [{
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "fingerprint": publish.digest(fp),
+        "trained": [f"{m} seed {s}" for (m, s), *_ in jobs], "reused": [f"{m} seed {s}" for m, s in published],
+        "selection_episodes": select_episodes, "timings": timings}]  # one entry per command that got here
     summary = {
         "name": cfg["name"], "budget": cfg["budget"], "dataset": dataset,
         "dataset_counts": meta.get("counts"), "data_policy": (meta.get("config") or {}).get("policy"),
@@ -474,7 +475,7 @@ def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
                                            for s, (p, st, v) in per.items()} for m, per in chosen.items()},
         "select": cfg["select"], "select_every": cfg["select_every"], "selection_episodes": select_episodes,
         "actors": {n: {"method": METHODS[m].display, "seed": s, "step": st} for n, (m, s, st) in actors.items()},
-        "bc_check": bc_check, "timings": timings,
+        "bc_check": bc_check, "timings": timings, "sittings": sittings,
         "eval_seconds_per_room": {METHODS[m].display: [r.seconds for r in res] for m, res in evals.items()},
     }
     (folder / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
@@ -498,6 +499,13 @@ def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
     print(f"[compare] wrote {folder}/ (table.md, table.csv, table_ci.*, paired.*, {fig.name if fig else ''}, "
           f"actors/, summary.json) in {timings['total_s']:.0f} s")
     return summary
+
+
+def _previous_sittings(folder: Path) -> list:
+    try:
+        return list(json.loads((folder / "summary.json").read_text()).get("sittings", []))
+    except (OSError, ValueError, AttributeError):
+        return []
 
 
 def run_train(cfg: dict, argv: list[str], launcher=None) -> dict:

@@ -103,14 +103,16 @@ def test_compare_micro_budget_writes_table_iii_shaped_files(tmp_path, dataset, e
     summary = json.loads((out / "summary.json").read_text())
     assert summary["select"] == "validation" and summary["selection_episodes"] == 4 * 2 * 2
     sel = summary["selection"]["IQL-CA"]["0"]
-    assert sel["step"] in (10, 20) and Path(sel["actor"]).name.startswith("actor_")
+    assert sel["step"] in (10, 20) and Path(sel["actor"]) == out / "actors" / "iql_ca_seed0.pt"
     # the selected policies, copied to results/<name>/actors/ (what the evaluation trials ran)
-    assert sorted(p.name for p in (out / "actors").iterdir()) == [
-        "README.md", "bc_seed0.pt", "iql_ca_seed0.pt", "iql_dm_seed0.pt", "iql_so_seed0.pt"]
+    assert sorted(p.name for p in (out / "actors").iterdir() if ".eval_" not in p.name) == [
+        "README.md", "bc_seed0.pt", "iql_ca_seed0.pt", "iql_dm_seed0.pt", "iql_so_seed0.pt", "selection.json"]
     for display, per in summary["selection"].items():
         m = next(k for k, v in summary["actors"].items() if v["method"] == display)
         assert summary["actors"][m]["step"] == per["0"]["step"]
-        assert actor_files_equal(out / "actors" / m, per["0"]["actor"])
+        method = summary["actors"][m]["method"].lower().replace("-", "_")
+        assert actor_files_equal(out / "actors" / m,
+                                 tmp_path / "runs" / method / "seed_0" / "actors" / f"actor_{per['0']['step']:08d}.pt")
     # validation tasks and evaluation tasks are disjoint
     val_tasks = {tuple(t.as_list()) for r in evaluate.evaluate_checkpoints(val[0][0][:1], **val[0][1])
                  for t in r.tasks["SEnv1"]}
@@ -131,10 +133,10 @@ def test_compare_micro_budget_writes_table_iii_shaped_files(tmp_path, dataset, e
 
 
 def test_rerun_of_final_actors_keeps_them_and_their_cached_evaluations(tmp_path, dataset, eval_calls):
-    """select=final evaluates each run's actor.pt: a rerun must leave it (and its cache key) alone."""
+    """select=final publishes each run's actor.pt and evaluates the copy: a rerun must leave both alone."""
     argv = micro(tmp_path, dataset, "select=final", "methods=bc,iql_ca")
     assert compare.main(argv) == 0
-    assert sorted(p.name for paths, _ in eval_calls for p in paths) == ["actor.pt", "actor.pt"]
+    assert sorted(p.name for paths, _ in eval_calls for p in paths) == ["bc_seed0.pt", "iql_ca_seed0.pt"]
     files = file_states(tmp_path)
     assert sorted(p.name for p in files) == ["actor.pt"] * 2 + ["actor_00000010.pt"] * 2 + ["actor_00000020.pt"] * 2 + [
         "bc_seed0.pt", "iql_ca_seed0.pt"]
@@ -145,6 +147,41 @@ def test_rerun_of_final_actors_keeps_them_and_their_cached_evaluations(tmp_path,
     assert summary["selection_episodes"] == 0
     assert summary["actors"] == {"bc_seed0.pt": {"method": "BC", "seed": 0, "step": 20},
                                  "iql_ca_seed0.pt": {"method": "IQL-CA", "seed": 0, "step": 20}}
+
+
+def test_method_by_method_sittings_reuse_published_actors_on_a_new_machine(tmp_path, dataset, eval_calls):
+    """Sitting 1 trains and publishes BC; sitting 2, on a machine without sitting 1's run folders and eval
+    caches, adds IQL-CA: BC is neither trained nor selected again, only evaluated from its published file."""
+    out = tmp_path / "res"
+    first = micro(tmp_path, dataset, "select=validation", "methods=bc")
+    assert compare.main(first) == 0
+    published = (out / "actors" / "bc_seed0.pt").read_bytes()
+    record = json.loads((out / "actors" / "selection.json").read_text())
+    assert list(record) == ["bc_seed0.pt"] and record["bc_seed0.pt"]["settings"]["train"]["steps"] == 20
+    import shutil
+    shutil.rmtree(tmp_path / "runs")  # a new machine: no run folders...
+    for cache in (out / "actors").glob("*.eval_*.json"):
+        cache.unlink()  # ...and no evaluation caches (they are not committed)
+    eval_calls.clear()
+    assert compare.main(micro(tmp_path, dataset, "select=validation", "methods=bc,iql_ca")) == 0
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["iql_ca"]  # BC was not trained again
+    val = [p for paths, kw in eval_calls if kw["split"] == "validation" for p in paths]
+    trials = [p.name for paths, kw in eval_calls if kw["split"] == "trials" for p in paths]
+    assert len(val) == 2 and all("iql_ca" in p.parts for p in val)  # only IQL-CA's 2 snapshots were selected
+    assert sorted(trials) == ["bc_seed0.pt", "iql_ca_seed0.pt"]
+    assert (out / "actors" / "bc_seed0.pt").read_bytes() == published
+    summary = json.loads((out / "summary.json").read_text())
+    assert [(x["trained"], x["reused"]) for x in summary["sittings"]] == [
+        (["bc seed 0"], []), (["iql_ca seed 0"], ["bc seed 0"])]
+    assert summary["selection"]["BC"]["0"]["step"] == record["bc_seed0.pt"]["step"]
+    assert {r["method"] for r in csv.DictReader(open(out / "table.csv"))} == {"BC", "IQL-CA"}
+    # other settings (here more updates) or an altered file: nothing is reused, BC trains again
+    (out / "actors" / "bc_seed0.pt").write_bytes(published[:-1] + bytes([published[-1] ^ 1]))
+    assert compare.published_runs_of(micro(tmp_path, dataset, "select=validation", "methods=bc")) == {}
+    (out / "actors" / "bc_seed0.pt").write_bytes(published)
+    assert set(compare.published_runs_of(micro(tmp_path, dataset, "select=validation", "methods=bc,iql_ca"))) == {
+        ("bc", 0), ("iql_ca", 0)}
+    assert compare.published_runs_of(micro(tmp_path, dataset, "select=validation", "train.steps=30")) == {}
 
 
 def test_select_every_takes_its_multiples_and_the_final_snapshot(tmp_path, dataset, eval_calls):

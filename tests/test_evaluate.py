@@ -201,6 +201,7 @@ def test_eval_result_json_round_trip(wall_room):
 
 def test_evaluate_cached_keeps_each_result_beside_its_actor(tmp_path, wall_room, monkeypatch):
     import os
+    import shutil
 
     actor = save_actor(_actor(seed=3), tmp_path / "run" / "actor.pt")
     kw = dict(scenarios=[wall_room], trials=2, tasks=3, max_steps=6)
@@ -213,11 +214,21 @@ def test_evaluate_cached_keeps_each_result_beside_its_actor(tmp_path, wall_room,
     for k in first.episodes["WallRoom"].keys():
         assert torch.equal(again.episodes["WallRoom"][k], first.episodes["WallRoom"][k]), k
     assert again.rates == first.rates
-    monkeypatch.undo()
-    # another setting, or a rewritten actor file, is evaluated afresh into its own file
-    evaluate_cached([actor], **{**kw, "max_steps": 7})
+    # the key is the file's bytes, not its path or time: a touched file, or the pair copied into another
+    # folder (another clone), reads the same result without evaluating
     st = actor.stat()
     os.utime(actor, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
+    (touched,) = evaluate_cached([actor], **kw)
+    elsewhere = tmp_path / "clone" / "actor.pt"
+    elsewhere.parent.mkdir()
+    shutil.copyfile(actor, elsewhere)
+    shutil.copyfile(caches[0], elsewhere.parent / caches[0].name)
+    (copied,) = evaluate_cached([elsewhere], **kw)
+    assert touched.rates == copied.rates == first.rates
+    monkeypatch.undo()
+    # another setting, or other weights in the file, is evaluated afresh into its own file
+    evaluate_cached([actor], **{**kw, "max_steps": 7})
+    save_actor(_actor(seed=4), actor)
     evaluate_cached([actor], **kw)
     assert len(list(actor.parent.glob("actor.eval_*.json"))) == 3
 

@@ -23,7 +23,9 @@ train:
   checkpoint_every: 10
   log_every: 1000
   num_threads: 2
-  precision: auto      # bf16 where the CPU/GPU has it (AVX512-BF16/AMX), else float32
+  precision: fp32      # every run in float32, whatever machine trains it: the protocol is trained method by
+                        # method over several sittings (README), and bf16 on one machine but not another would
+                        # confound the methods (train.precision=auto: bf16 where native, 2.4x faster, results/full_timing)
   compile: true         # ~25 s to build on 2 cores; 1.3-1.8x faster (bench/train_throughput.py)
 select: validation
 select_rooms: [SEnv1]
