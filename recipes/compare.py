@@ -1,78 +1,32 @@
-"""The paper's experiment end to end: collect, train BC / IQL-DM / IQL-SO / IQL-CA, evaluate, compare.
+"""The paper's experiment end to end: collect, train BC / IQL-DM / IQL-SO / IQL-CA, select, evaluate, compare.
 
 Usage::
 
     python recipes/compare.py budget=demo                      # make demo: minutes on 2 cores
     python recipes/compare.py budget=session name=session      # what one sitting allows (see its YAML)
-    python recipes/compare.py budget=full dataset=data/SEnv1_200k seeds=0,1,2,3,4
+    python recipes/compare.py budget=full dataset=data/SEnv1_200k_rl methods=iql_ca   # one method per sitting
     python recipes/compare.py budget=demo mode=sweep           # IQL-CA over rho on validation tasks
     python recipes/compare.py budget=demo train.steps=800 eval.tasks=5   # any setting, dotted
     python recipes/compare.py budget=full launcher=ray ray.address=HEAD:6379  # on a Ray cluster (docs/distributed.md)
 
-A ``budget`` is a preset file ``recipes/configs/compare_<budget>.yaml`` (plain data: dataset size,
-update steps, seeds, tasks per trial, ...); ``key=value`` / ``section.key=value`` override it.
-
-Pipeline (every stage resumes: rerun the same command after a kill):
-
-1. **Data**: ``dataset=<folder>`` reuses a dataset; otherwise ``fanav_trl.collect.run`` (recipes/collect.py) collects
-   ``collect.total`` transitions in SEnv1 (success:collision 9:1) into ``data/compare_<name>_<hash of
-   the collect settings>`` (so a changed preset never meets an old folder).
-   ``collect.policy=auto`` uses the LiDAR demonstrator checkpoint (the first existing path of
-   ``demonstrator``) and falls back to the privileged ``PlannerExpert``.
-2. **Training**: ``fanav_trl.learn.training.train_seeds`` for each method and seed, the paper's
-   hyper-parameters, ``train.steps`` updates, into ``runs/compare_<name>_<hash>/<method>/seed_<s>``
-   (the hash covers the dataset and every training setting but ``steps``: raising ``train.steps``
-   continues the same runs).
-3. **Selection** (``select``): ``final`` takes each run's last actor; ``validation`` evaluates the
-   candidate snapshots of each run -- every saved one, or with ``select_every=N`` those at multiples of
-   N updates plus the final one -- on the *validation* tasks of ``select_rooms`` (``select_tasks``
-   each, one trial) and keeps the one with the highest SR (ties: lower CR, then the later step); it
-   costs candidates x rooms x tasks episodes (``selection_episodes`` in ``summary.json``).  The
-   evaluation trials never take part in any selection.
-4. **Evaluation**: each selected policy once on ``eval.trials`` x ``eval.tasks`` evaluation tasks of
-   every room (deterministic action, all tasks of a room in one batched ``NavEnv``).
-5. **Outputs** in ``results/<name>/``:
-
-   * ``table.csv`` / ``table.md`` -- the paper's Table III shape (rows methods; SR / CR / TR per room
-     and Overall; mean +- std; the std is the population std over the seeds x trials rates, which
-     for one seed is exactly the paper's std over its 3 trials), with the paper's rows beside ours;
-   * ``table_ci.csv`` / ``table_ci.md`` -- the same rates with 95% bootstrap intervals (seeds, then
-     trials within seeds, resampled);
-   * ``paired.csv`` / ``paired.md`` -- per-task paired differences of each method against BC and
-     against IQL-SO (SR and CR, percentage points) with 95% bootstrap intervals over seeds and tasks;
-   * ``actors/<method>_seed<s>.pt`` -- each selected policy (weights only, the format of
-     ``fanav_trl.learn.models.save_actor``; rewritten only when it changes; the evaluation runs these
-     files), ``actors/README.md`` (which step each is, a loader example) and ``actors/selection.json``
-     (step, validation rates, SHA-1 and the fingerprint of dataset content + settings, ``fanav_trl.publish``);
-   * ``fig5_<room>.png`` -- the Fig.-5-style figure: one panel per method (its first seed) in SEnv3,
-     every task's trajectory with start, goal, success, crash and timeout markers;
-   * ``episodes.json`` (every episode's outcome, steps, path length, clearance per method and seed),
-     ``summary.json`` (dataset counts, selection, timings, BC-vs-demonstrator check),
-     ``config.yaml`` (the resolved settings) and ``command.txt`` (the exact command).
-
-**Sittings.** A run published in ``actors/`` with the same fingerprint is not trained or selected again,
-on any machine: ``methods=iql_ca``, then ``methods=bc,iql_ca``, ... builds the comparison method by method
-over several sittings (each adds its runs; ``summary.json`` lists every sitting's runs and timings), and
-a new clone with the committed actors and the dataset collected again by its command evaluates them
-without retraining.
-
-``mode=sweep`` trains IQL-CA for every ``sweep.ratios`` value (``natural`` = D_col's share of the
-data) and evaluates the final actors on *validation* tasks only, writing ``sweep.csv``, ``sweep.md``
-and ``sweep.png`` (SR and CR against rho, 95% intervals) to ``results/<name>/``, with its settings and
-command in ``sweep_config.yaml`` / ``sweep_command.txt`` (the comparison's files stay).  ``mode=both``
-runs the comparison, then the sweep (the comparison's IQL-CA runs are reused for rho = 0.015).
-``mode=train`` runs stages 1-2 only and writes ``train_timing.json`` (wall time, aggregate updates/s
-and the hours a 300k-update run of the same 20 runs would take at that rate) beside
-``train_config.yaml`` / ``train_command.txt``: the measured basis of the README's full-preset figure.
-
-``train.precision=auto`` (the ``full`` preset) trains in bf16 where the CPU (or GPU) runs it natively
-and in float32 elsewhere; ``fp32`` / ``bf16`` force one (bf16 on a CPU without it is refused).
+A ``budget`` is a preset file ``recipes/configs/compare_<budget>.yaml``; ``key=value`` /
+``section.key=value`` override it.  The stages (:mod:`fanav_trl.protocol`), each resumable (rerun the
+same command after a kill): data (``dataset=`` or a collection), training (every method x seed side by
+side, into ``runs/compare_<name>_<hash>/<method>/seed_<s>``), checkpoint selection on *validation*
+tasks only (``select``, ``select_every``), publication of the selected actors (``results/<name>/actors/``,
+:mod:`fanav_trl.publish`: a run published with the same dataset content and settings is not trained
+again, on any machine, so a comparison can be built method by method over several sittings), and one
+evaluation of each on the evaluation trials.  ``results/<name>/`` gets Table III's shape with the
+paper's rows beside ours (``table.*``), bootstrap intervals (``table_ci.*``), paired differences
+(``paired.*``), the Fig.-5 panels, ``episodes.json``, ``summary.json`` (counts, selection, every
+sitting's runs and timings), ``config.yaml`` and ``command.txt``.  ``mode=sweep``: IQL-CA over
+``sweep.ratios`` on validation tasks (``sweep.*``); ``mode=train``: stages 1-2 timed
+(``train_timing.json``).  Every file and rule in detail: docs/results.md.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import shlex
@@ -91,10 +45,25 @@ from fanav_trl import publish, report  # noqa: E402
 from fanav_trl.config import merge_config  # noqa: E402
 from fanav_trl.cputime import cpu_times, steal_share  # noqa: E402
 from fanav_trl.evaluate import Evaluator  # noqa: E402
-from fanav_trl.launch import LaunchError, RaySettings, evaluate_all, make_launcher, train_runs  # noqa: E402
+from fanav_trl.launch import LaunchError, RaySettings, evaluate_all, make_launcher  # noqa: E402
 from fanav_trl.learn.fused import retain_freed_memory  # noqa: E402
 from fanav_trl.learn.methods import METHODS  # noqa: E402
-from fanav_trl.plots import result_panels, save_method_panels, save_sweep_figure  # noqa: E402
+from fanav_trl.plots import save_sweep_figure  # noqa: E402
+from fanav_trl.protocol import (  # noqa: E402
+    compare_jobs,
+    data_path,
+    eval_kwargs,
+    fingerprint,
+    own_runs,
+    run_root_of,
+    save_figure,
+    stage_data,
+    stage_eval,
+    stage_select,
+    stage_train,
+    train_config,
+    validation_kwargs,
+)
 
 CONFIGS = Path(__file__).resolve().parent / "configs"  # budget=<name> reads configs/compare_<name>.yaml
 PAPER_TABLE = ROOT / "results" / "paper" / "table3.csv"
@@ -228,171 +197,11 @@ def check_config(cfg: dict) -> None:
         raise SystemExit(f"dataset={cfg['dataset']!r} is not a folder; collect one (recipes/collect.py) or drop it")
 
 
-# ---------------------------------------------------------------------------------------- stages
-def _tag(*parts) -> str:
-    """Short hash of settings: folders of different settings never mix (collect and train refuse that)."""
-    return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:8]
-
-
-def run_root_of(cfg: dict, dataset: str) -> Path:
-    """``runs/compare_<name>_<hash of dataset and training settings except steps>`` (more steps resume)."""
-    if cfg["run_root"]:
-        return Path(cfg["run_root"])
-    skip = ("steps", "progress", "num_threads", "log_every", "device")
-    train = {k: v for k, v in cfg["train"].items() if k not in skip}
-    train["precision"] = resolve_precision(train["precision"], cfg["train"]["device"])  # what the runs train in
-    return Path(f"runs/compare_{Path(cfg['name']).name}_{_tag(str(Path(dataset).resolve()), train, cfg['robot'])}")
-
-
-def fingerprint(cfg: dict, dataset: str) -> dict:
-    """What a published actor must have been produced by to be reused (:mod:`fanav_trl.publish`): the
-    dataset's content, the training settings of the run folder's hash plus ``steps``, the robot and the
-    selection rule."""
-    skip = ("progress", "num_threads", "log_every", "device")
-    train = {k: v for k, v in cfg["train"].items() if k not in skip}
-    train["precision"] = resolve_precision(train["precision"], cfg["train"]["device"])
-    return {"dataset": publish.dataset_fingerprint(dataset), "train": train, "robot": cfg["robot"],
-            "select": {k: cfg[k] for k in ("select", "select_rooms", "select_tasks", "select_every")}}
-
-
-def data_path(cfg: dict) -> str:
-    """``dataset``, or the folder a collection with the ``collect`` settings goes to."""
-    tag = _tag(cfg["collect"], cfg["robot"])
-    return cfg["dataset"] or cfg["data_dir"] or f"data/compare_{Path(cfg['name']).name}_{tag}"
-
-
 def published_runs_of(argv: list[str]) -> dict:
     """``{(method, seed): (actor file, step, validation)}``: the runs of ``compare.py <argv>`` already
     published in its results folder with its settings and dataset (:func:`fanav_trl.publish.published_runs`)."""
     cfg = load_config(argv)
-    return _ours(cfg, publish.published_runs(results_folder(cfg), fingerprint(cfg, data_path(cfg))))
-
-
-def _ours(cfg: dict, runs: dict) -> dict:
-    return {(m, s): v for (m, s), v in runs.items() if m in cfg["methods"] and s in cfg["seeds"]}
-
-
-def stage_data(cfg: dict) -> tuple[str, dict]:
-    """The dataset folder (reused or collected) and its metadata."""
-    path = data_path(cfg)
-    if not cfg["dataset"]:
-        from fanav_trl.collect import CollectConfig, run
-
-        c = cfg["collect"]
-        demonstrator = next((p for p in cfg["demonstrator"] if Path(p).is_file()), cfg["demonstrator"][0])
-        run(CollectConfig(out=path, robot=cfg["robot"], demonstrator=demonstrator,  # the section: its fields
-                          **{**c, "noise_std": tuple(c["noise_std"])}))
-    if not (Path(path) / "metadata.json").is_file():
-        raise SystemExit(f"dataset={path}: no metadata.json there, so not a dataset folder of recipes/collect.py; "
-                         f"collect one or point dataset= at one")
-    return path, json.loads((Path(path) / "metadata.json").read_text())
-
-
-def resolve_precision(precision: str, device: str = "cpu") -> str:
-    """``auto`` -> ``bf16`` where ``device`` runs bfloat16 natively, else ``fp32``; other values unchanged."""
-    if precision != "auto":
-        return precision
-    from fanav_trl.learn.fused import bf16_supported
-
-    return "bf16" if bf16_supported(device)[0] else "fp32"
-
-
-def train_config(cfg: dict, method: str, dataset: str, run_dir: str, **over):
-    """The :class:`~fanav_trl.learn.training.TrainConfig` of one run: the ``train`` section (``over`` on top),
-    ``engine`` as ``fused``, ``precision`` resolved, the robot's action bounds."""
-    from fanav_trl.learn.training import TrainConfig
-    from fanav_trl.sim.scenario import load_robot
-
-    t = {**cfg["train"], **over}
-    rob = load_robot(cfg["robot"])
-    return TrainConfig(method=method, dataset=dataset, run_dir=run_dir, fused=t.pop("engine") in ("stack", "fused"),
-                       **{**t, "hidden": tuple(t["hidden"]),
-                          "precision": resolve_precision(t["precision"], t["device"])},
-                       action_low=(rob.v_min, -rob.w_max), action_high=(rob.v_max, rob.w_max))
-
-
-def stage_train(cfg: dict, dataset: str, jobs, data=None, launcher=None) -> dict:
-    """Train every job ``(key, method, run folder, train overrides)``; returns ``{key: TrainResult}`` and
-    the wall time.  ``train.engine``: ``stack`` (default) trains the IQL runs side by side and the BC runs
-    in a second stack (:func:`fanav_trl.learn.training.train_stack`, fused update, each run with its own
-    data order, targets and optimizer); ``fused`` / ``reference`` train the runs one after another with
-    the fused or the reference (stock ``IQLLoss``) update.  ``launcher=ray``: each stack (or run) is a
-    Ray task (:func:`fanav_trl.launch.train_runs`)."""
-    if not jobs:
-        return {"runs": {}, "seconds": {}}
-    t0 = time.time()
-    cfgs = [dataclasses.replace(train_config(cfg, m, dataset, "", **over), run_dir=str(d)) for _, m, d, over in jobs]
-    stack = cfg["train"]["engine"] == "stack"
-    results = train_runs(cfgs, data, stack=stack, launcher=launcher)
-    wall = round(time.time() - t0, 1)
-    methods = ", ".join(dict.fromkeys(METHODS[m].display for _, m, _, _ in jobs))
-    print(f"[compare] trained {len(jobs)} runs ({methods}) x {cfgs[0].steps} steps "
-          f"{'side by side' if stack else 'one after another'} ({cfg['launcher']}) in {wall} s")
-    return {"runs": {k: r for (k, *_), r in zip(jobs, results)}, "seconds": {"stack" if stack else "runs": wall}}
-
-
-def compare_jobs(cfg: dict, run_root: Path) -> list:
-    """The comparison's training jobs: ``((method, seed), method, run_root/method/seed_<s>, {})``."""
-    return [((m, s), m, run_root / m / f"seed_{s}", {}) for m in cfg["methods"] for s in cfg["seeds"]]
-
-
-def _validation_kwargs(cfg: dict, rooms, tasks) -> dict:
-    return dict(scenarios=list(rooms), trials=1, tasks=int(tasks), split="validation", robot=cfg["robot"],
-                max_steps=int(cfg["eval"]["max_steps"]) or None, keep_trajectories=False)
-
-
-def stage_select(cfg: dict, runs: dict, launcher=None) -> tuple[dict, int]:
-    """``{method: {seed: (actor file, step, validation rates or None)}}`` and the number of validation
-    episodes spent: each run's final actor (0 episodes), or (``select=validation``) its candidate snapshot
-    (all, or those at multiples of ``select_every`` plus the last) with the highest validation SR (ties:
-    lower CR, later step)."""
-    if cfg["select"] == "final":
-        return {m: {s: (Path(d) / "actor.pt", None, None) for s, d in per.items()} for m, per in runs.items()}, 0
-    every = int(cfg["select_every"])
-    snaps = {(m, s): sorted((int(p.stem.split("_")[-1]), p) for p in (Path(d) / "actors").glob("actor_*.pt")
-                            if p.stem.split("_")[-1].isdigit()) or [(-1, Path(d) / "actor.pt")]
-             for m, per in runs.items() for s, d in per.items()}
-    snaps = {k: [(st, p) for st, p in v if not every or st % every == 0 or st == v[-1][0]] for k, v in snaps.items()}
-    flat = [(key, step, p) for key, per in snaps.items() for step, p in per]
-    episodes = len(flat) * len(cfg["select_rooms"]) * int(cfg["select_tasks"])
-    print(f"[compare] selection: {len(flat)} snapshots x {len(cfg['select_rooms'])} room(s) x {cfg['select_tasks']} "
-          f"validation tasks = {episodes} episodes")
-    results = evaluate_all([p for _, _, p in flat], launcher=launcher, cached=True,
-                           workers=int(cfg["eval"]["workers"]), **_validation_kwargs(cfg, cfg["select_rooms"],
-                                                                                    cfg["select_tasks"]))
-    chosen: dict = {m: {} for m in runs}
-    for (m, s) in snaps:
-        scored = [(res.rates["Overall"]["SR"][0], -res.rates["Overall"]["CR"][0], step, p, res.rates)
-                  for (key, step, p), res in zip(flat, results) if key == (m, s)]
-        best = max(scored, key=lambda x: (x[0], x[1], x[2]))
-        chosen[m][s] = (best[3], best[2], best[4])
-        print(f"[compare] {METHODS[m].display} seed {s}: selected step {best[2]} on validation "
-              f"(SR {best[0]:.1f}, CR {-best[1]:.1f}; {len(scored)} snapshots)")
-    return chosen, episodes
-
-
-def stage_eval(cfg: dict, chosen: dict, launcher=None) -> dict:
-    """``{method: [EvalResult per seed]}`` on the evaluation trials (each policy once)."""
-    flat = [(m, p) for m, per in chosen.items() for (p, _, _) in per.values()]
-    results = evaluate_all([p for _, p in flat], launcher=launcher, cached=True, workers=int(cfg["eval"]["workers"]),
-                           **_eval_kwargs(cfg))
-    out: dict = {m: [] for m in chosen}
-    for (m, _), r in zip(flat, results):
-        out[m].append(r)
-    return out
-
-
-def save_figure(folder: Path, cfg: dict, evals: dict) -> Path | None:
-    """``fig5_<room>.png``: each method's first seed on every evaluation task of ``figure_room``."""
-    from fanav_trl.sim.scenario import load_scenario
-
-    rooms = list(next(iter(evals.values()))[0].episodes)
-    room = cfg["figure_room"] if cfg["figure_room"] in rooms else rooms[-1]
-    panels = result_panels({METHODS[m].display: results[0] for m, results in evals.items()}, room)
-    n_tasks = len(next(iter(evals.values()))[0].tasks[room])
-    scenario = load_scenario(dict(zip(rooms, cfg["eval"]["rooms"]))[room])
-    return save_method_panels(folder / f"fig5_{room}.png", scenario, panels,
-                              title=f"{room}: all {n_tasks} evaluation tasks, seed {cfg['seeds'][0]} of each method")
+    return own_runs(cfg, publish.published_runs(results_folder(cfg), fingerprint(cfg, data_path(cfg))))
 
 
 # ---------------------------------------------------------------------------------------- runs
@@ -411,12 +220,6 @@ def _prepare(cfg: dict, argv: list[str], prefix: str = "") -> Path:
     return folder
 
 
-def _eval_kwargs(cfg: dict) -> dict:
-    e = cfg["eval"]
-    return dict(scenarios=list(e["rooms"]), trials=int(e["trials"]), tasks=int(e["tasks"]), split="trials",
-                robot=cfg["robot"], max_steps=int(e["max_steps"]) or None)
-
-
 def _timed(timings: dict, key: str, fn, *args, **kw):
     t0 = time.time()
     out = fn(*args, **kw)
@@ -426,14 +229,14 @@ def _timed(timings: dict, key: str, fn, *args, **kw):
 
 def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
     t_start = time.time()
-    Evaluator(**_eval_kwargs(cfg))  # unknown rooms / too few tasks: refuse before any work
+    Evaluator(**eval_kwargs(cfg))  # unknown rooms / too few tasks: refuse before any work
     folder = _prepare(cfg, argv)
     timings: dict = {}
     dataset, meta = _timed(timings, "data_s", stage_data, cfg)
     from fanav_trl.learn.data import load_dataset
 
     fp = fingerprint(cfg, dataset)
-    published = _ours(cfg, publish.published_runs(folder, fp))  # an earlier sitting's selection: not trained again
+    published = own_runs(cfg, publish.published_runs(folder, fp))  # an earlier sitting's selection: not trained again
     jobs = [j for j in compare_jobs(cfg, run_root_of(cfg, dataset)) if j[0] not in published]
     if published:
         print(f"[compare] {len(published)} run(s) published in {folder / 'actors'} with these settings and dataset: "
@@ -545,7 +348,7 @@ def run_sweep(cfg: dict, argv: list[str], launcher=None) -> dict:
     """IQL-CA over rho on validation tasks; SR/CR against rho (no evaluation trial is touched)."""
     t_start = time.time()
     sw = cfg["sweep"]
-    kwargs = _validation_kwargs(cfg, sw["rooms"], sw["tasks"])
+    kwargs = validation_kwargs(cfg, sw["rooms"], sw["tasks"])
     Evaluator(**kwargs)  # refuse bad rooms / task counts before any work
     folder = _prepare(cfg, argv, prefix="sweep_")
     dataset, meta = stage_data(cfg)

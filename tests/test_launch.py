@@ -187,6 +187,8 @@ def _numbers(folder: Path) -> dict:
     s = json.loads((folder / "summary.json").read_text())
     for k in ("timings", "eval_seconds_per_room", "name"):
         s.pop(k)
+    s["sittings"] = [{k: v for k, v in x.items() if k in ("trained", "reused", "selection_episodes")}
+                     for x in s["sittings"]]
     return json.loads(json.dumps(s).replace(str(folder), "TREE"))
 
 
