@@ -106,14 +106,17 @@ def train_config(cfg: dict, method: str, dataset: str, run_dir: str, **over):
 
 
 def stage_train(cfg: dict, dataset: str, jobs, data=None, launcher=None) -> dict:
-    """Train every job ``(key, method, run folder, train overrides)``; returns ``{key: TrainResult}`` and
-    the wall time.  ``train.engine``: ``stack`` (default) trains the IQL runs side by side and the BC runs
-    in a second stack (:func:`fanav_trl.learn.training.train_stack`, fused update, each run with its own
-    data order, targets and optimizer); ``fused`` / ``reference`` train the runs one after another with
-    the fused or the reference (stock ``IQLLoss``) update.  ``launcher=ray``: each stack (or run) is a
-    Ray task (:func:`fanav_trl.launch.train_runs`)."""
+    """Train every job ``(key, method, run folder, train overrides)`` (the overrides name the run's ``seed``: a job
+    without one is refused, so no two seeds of a method can silently train alike); returns ``{key:
+    TrainResult}`` and the wall time. ``train.engine``: ``stack`` (default) trains the IQL runs side by side
+    and the BC runs in a second stack (:func:`fanav_trl.learn.training.train_stack`, fused update, each run
+    with its own data order, targets and optimizer); ``fused`` / ``reference`` train the runs one after
+    another with the fused or the reference (stock ``IQLLoss``) update. ``launcher=ray``: each stack (or
+    run) is a Ray task (:func:`fanav_trl.launch.train_runs`)."""
     if not jobs:
         return {"runs": {}, "seconds": {}}
+    if any("seed" not in over for *_, over in jobs):
+        raise ValueError("stage_train: every job's overrides must name its seed, e.g. {'seed': 0}")
     t0 = time.time()
     cfgs = [dataclasses.replace(train_config(cfg, m, dataset, "", **over), run_dir=str(d)) for _, m, d, over in jobs]
     stack = cfg["train"]["engine"] == "stack"
@@ -126,8 +129,8 @@ def stage_train(cfg: dict, dataset: str, jobs, data=None, launcher=None) -> dict
 
 
 def compare_jobs(cfg: dict, run_root: Path) -> list:
-    """The comparison's training jobs: ``((method, seed), method, run_root/method/seed_<s>, {})``."""
-    return [((m, s), m, run_root / m / f"seed_{s}", {}) for m in cfg["methods"] for s in cfg["seeds"]]
+    """The comparison's training jobs: ``((method, seed), method, run_root/method/seed_<s>, {"seed": s})``."""
+    return [((m, s), m, run_root / m / f"seed_{s}", {"seed": s}) for m in cfg["methods"] for s in cfg["seeds"]]
 
 
 def validation_kwargs(cfg: dict, rooms, tasks) -> dict:

@@ -8,9 +8,9 @@ the dataset's content (:func:`dataset_fingerprint`), every training setting that
 (the run folder's hash inputs plus ``steps``), the robot and the selection rule.
 
 :func:`published_runs` returns the entries whose fingerprint equals the current one and whose file is
-unchanged, so a comparison can be run method by method over several sittings, on any machine: a
-rerun with more methods trains and selects only the runs that are not published yet, and evaluates
-the published ones from their committed files (the datasets and intermediate checkpoints stay out
+unchanged, so a comparison can be run method by method over several sittings, in any clone: a rerun
+with more methods trains and selects only the runs that are not published yet, and evaluates the
+published ones from their committed files (the datasets and intermediate checkpoints stay out
 of git).  An entry of another fingerprint is never reused and never deleted; the next write replaces
 it.
 
@@ -87,9 +87,10 @@ def file_sha1(path: str | Path) -> str:
 
 def dataset_fingerprint(path: str | Path) -> str:
     """SHA-1 of a dataset folder's stored rows: every ``*.memmap`` file's relative path and bytes, in
-    order (not ``metadata.json``, which holds creation times and absolute paths).  The collection is a
-    function of its seeds (:mod:`fanav_trl.collect`), so a dataset collected again with the same
-    command, on any machine, has the same fingerprint."""
+    order (not ``metadata.json``, which holds creation times and absolute paths).  A collection is a
+    function of its seeds on one machine (:mod:`fanav_trl.collect`), so collecting again there gives the
+    same fingerprint; another CPU type may round the policy's float32 arithmetic differently and give
+    other rows (results/datasets/SEnv1_200k_rl/README.md), hence another fingerprint."""
     root = Path(path)
     files = sorted(root.rglob("*.memmap"))
     if not files:

@@ -15,7 +15,7 @@ same command after a kill): data (``dataset=`` or a collection), training (every
 side, into ``runs/compare_<name>_<hash>/<method>/seed_<s>``), checkpoint selection on *validation*
 tasks only (``select``, ``select_every``), publication of the selected actors (``results/<name>/actors/``,
 :mod:`fanav_trl.publish`: a run published with the same dataset content and settings is not trained
-again, on any machine, so a comparison can be built method by method over several sittings), and one
+again, in any clone, so a comparison can be built method by method over several sittings), and one
 evaluation of each on the evaluation trials.  ``results/<name>/`` gets Table III's shape with the
 paper's rows beside ours (``table.*``), bootstrap intervals (``table_ci.*``), paired differences
 (``paired.*``), the Fig.-5 panels, ``episodes.json``, ``summary.json`` (counts, selection, every
@@ -361,7 +361,7 @@ def run_sweep(cfg: dict, argv: list[str], launcher=None) -> dict:
     main_rho = lambda rho: rho != "natural" and math.isclose(float(rho), float(cfg["train"]["ratio"]))  # noqa: E731
     roots = {str(rho): run_root / "iql_ca" if main_rho(rho) else run_root / "sweep" / f"rho_{rho}"
              for rho in sw["ratios"]}  # the comparison's own rho reuses its IQL-CA runs
-    jobs = [((str(rho), s), "iql_ca", roots[str(rho)] / f"seed_{s}", {"ratio": rho}) for rho in sw["ratios"]
+    jobs = [((str(rho), s), "iql_ca", roots[str(rho)] / f"seed_{s}", {"ratio": rho, "seed": s}) for rho in sw["ratios"]
             for s in seeds]  # every rho x seed (side by side with engine=stack)
     trained = stage_train(cfg, dataset, jobs, data=data, launcher=launcher)["runs"]
     evals = evaluate_all([r.actor_path for r in trained.values()], launcher=launcher, cached=True,

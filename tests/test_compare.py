@@ -184,6 +184,18 @@ def test_method_by_method_sittings_reuse_published_actors_on_a_new_machine(tmp_p
     assert compare.published_runs_of(micro(tmp_path, dataset, "select=validation", "train.steps=30")) == {}
 
 
+def test_each_seed_trains_its_own_run(tmp_path, dataset):
+    """seeds=0,1: two run folders whose configs say seed 0 and seed 1 and whose actors differ."""
+    import torch
+
+    assert compare.main(micro(tmp_path, dataset, "mode=train", "methods=bc,iql_ca", "seeds=0,1")) == 0
+    for m in ("bc", "iql_ca"):
+        runs = [tmp_path / "runs" / m / f"seed_{s}" for s in (0, 1)]
+        assert [json.loads((r / "config.json").read_text())["seed"] for r in runs] == [0, 1]
+        a, b = (torch.load(r / "actor.pt", weights_only=True)["state_dict"] for r in runs)
+        assert any(not torch.equal(a[k], b[k]) for k in a), m
+
+
 def test_select_every_takes_its_multiples_and_the_final_snapshot(tmp_path, dataset, eval_calls):
     argv = micro(tmp_path, dataset, "select=validation", "select_every=20", "train.steps=30", "methods=bc,iql_ca")
     assert compare.main(argv) == 0
