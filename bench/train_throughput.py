@@ -72,6 +72,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fanav_trl.config import parse_config  # noqa: E402
+from fanav_trl.cputime import cpu_times, steal_share  # noqa: E402
 from fanav_trl.learn import fused as F  # noqa: E402
 from fanav_trl.learn.device import resolve_device  # noqa: E402
 from fanav_trl.learn.training import ReferenceEngine, Run, TrainConfig, synthetic_rows  # noqa: E402
@@ -373,15 +374,6 @@ def matmul_ceiling(device):
     return out
 
 
-def cpu_steal() -> tuple[int, int] | None:
-    """(steal, total) jiffies of all CPUs from /proc/stat: time the hypervisor gave to other guests."""
-    try:
-        f = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
-    except (OSError, ValueError):
-        return None
-    return f[7], sum(f)
-
-
 def timed(step, device, seconds, min_steps=3):
     sync(device)
     t, n = time.perf_counter(), 0
@@ -458,13 +450,13 @@ def main(argv=None):
     for step, _, _ in rows.values():  # warm-up (allocator, oneDNN kernels, compiled graphs)
         for _ in range(3):
             step()
-    steal0 = cpu_steal()
+    cpu0 = cpu_times()
     ceiling = matmul_ceiling(device)
     rates = {name: [] for name in rows}
     for _ in range(o["rounds"]):
         for name, (step, _, _) in rows.items():
             rates[name].append(timed(step, device, o["seconds"]))
-    steal1 = cpu_steal()
+    share = steal_share(cpu0, cpu_times())
     base = None
     print(f"\n{'update':<44} {'updates/s':>10} {'x (a)':>7} {'GFLOP/upd':>10} {'GFLOP/s':>8}")
     for name, (_step, k, fl) in rows.items():
@@ -483,8 +475,7 @@ def main(argv=None):
         "\nmatmul ceiling (best of 5 x 0.3 s): "
         + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in ceiling.items())
     )
-    if steal0 and steal1 and steal1[1] > steal0[1]:
-        share = (steal1[0] - steal0[0]) / (steal1[1] - steal0[1])
+    if share is not None:
         print(f"CPU time the hypervisor stole while timing: {100 * share:.1f}% (shared host; 0 on a quiet one)")
     if compile_notes:
         print("torch.compile build time (three loss phases + 3 steps): " + "; ".join(compile_notes))
