@@ -391,6 +391,9 @@ def test_stack_of_all_methods_and_refusals(tmp_path, data):
     with pytest.raises(ValueError) as err:
         train_stack([cfgs[0], dataclasses.replace(cfgs[1], lr=1e-3, run_dir=str(tmp_path / "x"))], data)
     assert "lr" in str(err.value) and "\n" not in str(err.value)
+    with pytest.raises(ValueError, match="same method, ratio and seed") as err:  # a lost seed: identical runs
+        train_stack([cfgs[0], dataclasses.replace(cfgs[0], run_dir=str(tmp_path / "twin"))], data)
+    assert "\n" not in str(err.value)
     with pytest.raises(ValueError, match="bf16"):
         TrainConfig(precision="bf16", fused=False).validate()
 

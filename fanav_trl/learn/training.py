@@ -217,6 +217,13 @@ def _check_stackable(cfgs: list[TrainConfig]) -> None:
     dirs = [str(Path(c.run_dir).resolve()) for c in cfgs]
     if len(set(dirs)) != len(dirs):
         raise ValueError("runs of one stack need distinct run_dir folders; give each run its own")
+    same = {}
+    for c in cfgs:  # equal method, ratio and seed train bit-identical runs: a lost seed, not a replicate
+        key = (c.method, c.ratio, c.seed)
+        if key in same:
+            raise ValueError(f"runs {same[key]} and {c.run_dir} of one stack have the same method, ratio and seed "
+                             f"{key}: they would train identically; give each run its own seed")
+        same[key] = c.run_dir
 
 
 def train_stack(
