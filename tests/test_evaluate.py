@@ -122,11 +122,20 @@ def test_deterministic_and_skipping_finished_robots_changes_nothing():
     a = Evaluator(**kw)(actor)
     b = Evaluator(**kw)(actor)
     c = Evaluator(**kw, skip_finished=False)(actor)
-    for other in (b, c):
-        for k in ("success", "collision", "steps", "path_length", "min_clearance"):
-            assert torch.equal(a.episodes["SEnv1"][k], other.episodes["SEnv1"][k]), k
-        for ta, tb in zip(a.trajectories["SEnv1"], other.trajectories["SEnv1"]):
-            np.testing.assert_array_equal(ta, tb)
+    # the same settings twice: bit-identical
+    for k in ("success", "collision", "steps", "path_length", "min_clearance"):
+        assert torch.equal(a.episodes["SEnv1"][k], b.episodes["SEnv1"][k]), k
+    for ta, tb in zip(a.trajectories["SEnv1"], b.trajectories["SEnv1"]):
+        np.testing.assert_array_equal(ta, tb)
+    # stepping the finished robots too: the same outcomes and step counts exactly; poses, clearances and
+    # path lengths within float32 rounding -- the actor's matmul on a batch of another size may round
+    # its last bit differently on some CPUs (seen on an AVX2-only one: 1.2e-7 m; bit-identical on AVX-512)
+    for k in ("success", "collision", "steps"):
+        assert torch.equal(a.episodes["SEnv1"][k], c.episodes["SEnv1"][k]), k
+    for k in ("path_length", "min_clearance"):
+        torch.testing.assert_close(a.episodes["SEnv1"][k], c.episodes["SEnv1"][k], rtol=0, atol=1e-5)
+    for ta, tc in zip(a.trajectories["SEnv1"], c.trajectories["SEnv1"]):
+        np.testing.assert_allclose(ta, tc, rtol=0, atol=1e-5)
     assert a.rates == b.rates == c.rates
 
 
