@@ -26,7 +26,7 @@ from fanav_trl.learn.methods import METHODS
 from fanav_trl.plots import result_panels, save_method_panels
 
 __all__ = ["compare_jobs", "data_path", "eval_kwargs", "fingerprint", "own_runs", "resolve_precision",
-           "run_root_of", "save_figure", "settings_tag", "stage_data", "stage_eval", "stage_select",
+           "run_root_of", "run_settings", "save_figure", "settings_tag", "stage_data", "stage_eval", "stage_select",
            "stage_train", "train_config", "validation_kwargs"]
 
 def settings_tag(*parts) -> str:
@@ -34,13 +34,20 @@ def settings_tag(*parts) -> str:
     return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:8]
 
 
+def run_settings(cfg: dict) -> dict:
+    """The ``train`` settings that change what a run computes (not progress, threads, logging or device),
+    ``precision`` resolved to what the runs train in."""
+    skip = ("progress", "num_threads", "log_every", "device")
+    train = {k: v for k, v in cfg["train"].items() if k not in skip}
+    train["precision"] = resolve_precision(train["precision"], cfg["train"]["device"])
+    return train
+
+
 def run_root_of(cfg: dict, dataset: str) -> Path:
     """``runs/compare_<name>_<hash of dataset and training settings except steps>`` (more steps resume)."""
     if cfg["run_root"]:
         return Path(cfg["run_root"])
-    skip = ("steps", "progress", "num_threads", "log_every", "device")
-    train = {k: v for k, v in cfg["train"].items() if k not in skip}
-    train["precision"] = resolve_precision(train["precision"], cfg["train"]["device"])  # what the runs train in
+    train = {k: v for k, v in run_settings(cfg).items() if k != "steps"}  # more steps continue the same runs
     tag = settings_tag(str(Path(dataset).resolve()), train, cfg["robot"])
     return Path(f"runs/compare_{Path(cfg['name']).name}_{tag}")
 
@@ -49,10 +56,7 @@ def fingerprint(cfg: dict, dataset: str) -> dict:
     """What a published actor must have been produced by to be reused (:mod:`fanav_trl.publish`): the
     dataset's content, the training settings of the run folder's hash plus ``steps``, the robot and the
     selection rule."""
-    skip = ("progress", "num_threads", "log_every", "device")
-    train = {k: v for k, v in cfg["train"].items() if k not in skip}
-    train["precision"] = resolve_precision(train["precision"], cfg["train"]["device"])
-    return {"dataset": publish.dataset_fingerprint(dataset), "train": train, "robot": cfg["robot"],
+    return {"dataset": publish.dataset_fingerprint(dataset), "train": run_settings(cfg), "robot": cfg["robot"],
             "select": {k: cfg[k] for k in ("select", "select_rooms", "select_tasks", "select_every")}}
 
 
