@@ -1,6 +1,6 @@
 """The comparison's stages (:mod:`recipes/compare.py <compare>` orchestrates them): data, training,
 checkpoint selection on validation tasks, publication and evaluation, over the comparison's resolved
-settings (``cfg``: the dict of ``compare.CompareConfig``).
+settings (``cfg``: the dict of :class:`CompareConfig`, from :func:`load_config`).
 
 * :func:`stage_data` -- reuse ``dataset=`` or collect (:func:`fanav_trl.collect.run`);
 * :func:`stage_train` -- every ``(key, method, run folder, overrides)`` job, side by side per stack
@@ -18,17 +18,152 @@ import dataclasses
 import hashlib
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from omegaconf import OmegaConf
+
 from fanav_trl import publish
-from fanav_trl.launch import evaluate_all, train_runs
+from fanav_trl.config import merge_config
+from fanav_trl.launch import RaySettings, evaluate_all, train_runs
 from fanav_trl.learn.methods import METHODS
 from fanav_trl.plots import result_panels, save_method_panels
 
-__all__ = ["compare_jobs", "data_path", "eval_kwargs", "fingerprint", "own_runs", "resolve_precision",
-           "run_root_of", "run_settings", "save_figure", "settings_tag", "stage_data", "stage_eval", "stage_select",
-           "stage_train", "train_config", "validation_kwargs"]
+__all__ = ["check_config", "compare_jobs", "CompareConfig", "data_path", "DEFAULTS", "eval_kwargs", "fingerprint",
+           "load_config", "own_runs", "resolve_precision", "run_root_of", "run_settings", "save_figure",
+           "settings_tag", "stage_data", "stage_eval", "stage_select", "stage_train", "train_config",
+           "validation_kwargs"]
 
+# ---------------------------------------------------------------------------------------- settings
+# Every setting of recipes/compare.py and its default; a preset file overrides some, the command line any.
+@dataclass
+class CollectSection:  # recipes/collect.py's settings; inject / noise*: its defaults (the data policy's own
+    scenario: str = "SEnv1"  # episodes at the calibrated noise); the demo preset: near_miss, noise none
+    total: int = 4000
+    exp_ratio: float = 0.9
+    policy: str = "auto"
+    seed: int = 0
+    workers: int = 1
+    num_envs: int = 8
+    frames_per_batch: int = 25
+    segment: int = 2000
+    p_arm: float = 0.2
+    inject: str = "none"
+    noise: str = "sample"
+    noise_scale: float = 0.424
+    noise_std: list[float] = field(default_factory=lambda: [0.05, 0.3])
+    noise_corr: float = 0.8
+    progress: bool = True
+
+
+@dataclass
+class TrainSection:
+    steps: int = 300
+    steps_per_epoch: int = 100
+    checkpoint_every: int = 1
+    log_every: int = 100
+    batch_size: int = 256
+    ratio: float | str = 0.015  # a share, or natural
+    temperature: float = 1.0
+    reward_scale: float = 1.0
+    crash_oversample: int = 1
+    hidden: list[int] = field(default_factory=lambda: [256, 256])
+    num_threads: int = 1
+    engine: str = "stack"  # stack | fused | reference
+    precision: str = "fp32"  # fp32 | bf16 | auto (bf16 where it is native)
+    compile: bool = False
+    progress: bool = False
+    logger: str = "csv"
+    device: str = "cpu"  # cpu | cuda[:N] (docs/gpu.md); not part of the run folder's hash (runs resume across devices)
+
+
+@dataclass
+class EvalSection:
+    rooms: list[str] = field(default_factory=lambda: ["SEnv1", "SEnv2", "SEnv3"])
+    trials: int = 3
+    tasks: int = 10
+    max_steps: int = 0  # 0: the robot profile's
+    workers: int = 1
+
+
+@dataclass
+class SweepSection:
+    ratios: list[float | str] = field(default_factory=lambda: [0.0, 0.005, 0.015, 0.05, "natural"])
+    rooms: list[str] = field(default_factory=lambda: ["SEnv1", "SEnv2", "SEnv3"])
+    tasks: int = 20
+    seeds: list[int] = field(default_factory=list)  # empty: the comparison's seeds
+
+
+@dataclass
+class CompareConfig:
+    name: str = ""  # results/<name>; default: the budget name
+    budget: str = "demo"
+    mode: str = "compare"  # compare | sweep | both | train
+    description: str = ""
+    dataset: str = ""  # reuse this dataset folder instead of collecting
+    data_dir: str = ""  # where to collect; default data/compare_<name>_<hash>
+    run_root: str = ""  # default runs/compare_<name>_<hash>
+    demonstrator: list[str] = field(default_factory=lambda: ["results/demonstrator/demonstrator.pt",
+                                                             "runs/demonstrator/demonstrator.pt"])
+    methods: list[str] = field(default_factory=lambda: ["bc", "iql_dm", "iql_so", "iql_ca"])
+    seeds: list[int] = field(default_factory=lambda: [0])
+    robot: str = "turtlebot"
+    collect: CollectSection = field(default_factory=CollectSection)
+    train: TrainSection = field(default_factory=TrainSection)
+    select: str = "final"  # final | validation
+    select_rooms: list[str] = field(default_factory=lambda: ["SEnv1"])
+    select_tasks: int = 20
+    select_every: int = 0  # validation candidates: snapshots at multiples of this many updates + the final one (0: all)
+    eval: EvalSection = field(default_factory=EvalSection)
+    figure_room: str = "SEnv3"
+    n_boot: int = 4000
+    sweep: SweepSection = field(default_factory=SweepSection)
+    launcher: str = "local"  # local | ray: training stacks and policy x room evaluations as Ray tasks
+    ray: RaySettings = field(default_factory=RaySettings)
+
+
+DEFAULTS: dict = dataclasses.asdict(CompareConfig())
+
+
+def load_config(argv: list[str], presets_dir: Path) -> dict:
+    """Defaults <- ``<presets_dir>/compare_<budget>.yaml`` <- ``key=value`` / ``section.key=value``
+    (``recipes/compare.py``'s settings, resolved and checked, as a plain dict)."""
+    cfg = OmegaConf.to_container(merge_config(CompareConfig, argv, preset_key="budget", presets_dir=presets_dir,
+                                              preset_pattern="compare_{}.yaml", default_preset="demo"))
+    check_config(cfg)
+    cfg["name"] = cfg["name"] or Path(cfg["budget"]).stem.removeprefix("compare_")
+    return cfg
+
+
+def check_config(cfg: dict) -> None:
+    bad = [m for m in cfg["methods"] if m not in METHODS]
+    if bad or not cfg["methods"]:
+        raise SystemExit(f"methods={cfg['methods']}: choose from {list(METHODS)}")
+    if not cfg["seeds"] or len(set(cfg["seeds"])) != len(cfg["seeds"]):
+        raise SystemExit(f"seeds={cfg['seeds']}: need a non-empty list of distinct ints")
+    for key, rho in [("train.ratio", cfg["train"]["ratio"])] + [("sweep.ratios", r) for r in cfg["sweep"]["ratios"]]:
+        if isinstance(rho, str) and rho != "natural":
+            raise SystemExit(f"setting {key}={rho!r}: expected a number or natural")
+    if cfg["train"]["engine"] not in ("stack", "fused", "reference"):
+        raise SystemExit(f"train.engine={cfg['train']['engine']!r}: use stack, fused or reference")
+    if cfg["select"] not in ("final", "validation"):
+        raise SystemExit(f"select={cfg['select']!r}: use final or validation")
+    every, t = int(cfg["select_every"]), cfg["train"]
+    if every < 0 or every % (int(t["checkpoint_every"]) * int(t["steps_per_epoch"])):
+        raise SystemExit(f"select_every={every}: use 0 (every snapshot) or a multiple of the snapshot interval, "
+                         f"train.checkpoint_every x steps_per_epoch = {t['checkpoint_every'] * t['steps_per_epoch']}")
+    if cfg["launcher"] not in ("local", "ray"):
+        raise SystemExit(f"launcher={cfg['launcher']!r}: use local or ray")
+    if cfg["mode"] not in ("compare", "sweep", "both", "train"):
+        raise SystemExit(f"mode={cfg['mode']!r}: use compare, sweep, both or train")
+    for k in ("trials", "tasks"):
+        if int(cfg["eval"][k]) < 1:
+            raise SystemExit(f"eval.{k}={cfg['eval'][k]} must be >= 1")
+    if cfg["dataset"] and not Path(cfg["dataset"]).is_dir():
+        raise SystemExit(f"dataset={cfg['dataset']!r} is not a folder; collect one (recipes/collect.py) or drop it")
+
+
+# ---------------------------------------------------------------------------------------- stages
 def settings_tag(*parts) -> str:
     """Short hash of settings: folders of different settings never mix (collect and train refuse that)."""
     return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:8]

@@ -26,26 +26,22 @@ sitting's runs and timings), ``config.yaml`` and ``command.txt``.  ``mode=sweep`
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import shlex
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
-from omegaconf import OmegaConf
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fanav_trl import publish, report  # noqa: E402
-from fanav_trl.config import merge_config  # noqa: E402
+from fanav_trl import protocol, publish, report  # noqa: E402
 from fanav_trl.cputime import cpu_times, steal_share  # noqa: E402
 from fanav_trl.evaluate import Evaluator  # noqa: E402
-from fanav_trl.launch import LaunchError, RaySettings, evaluate_all, make_launcher  # noqa: E402
+from fanav_trl.launch import LaunchError, evaluate_all, make_launcher  # noqa: E402
 from fanav_trl.learn.fused import retain_freed_memory  # noqa: E402
 from fanav_trl.learn.methods import METHODS  # noqa: E402
 from fanav_trl.plots import save_sweep_figure  # noqa: E402
@@ -69,132 +65,12 @@ CONFIGS = Path(__file__).resolve().parent / "configs"  # budget=<name> reads con
 PAPER_TABLE = ROOT / "results" / "paper" / "table3.csv"
 
 
-# ---------------------------------------------------------------------------------------- config
-# Every setting and its default; a preset file overrides some, the command line any (fanav_trl.config).
-@dataclass
-class CollectSection:  # recipes/collect.py's settings; inject / noise*: its defaults (the data policy's own
-    scenario: str = "SEnv1"  # episodes at the calibrated noise); the demo preset: near_miss, noise none
-    total: int = 4000
-    exp_ratio: float = 0.9
-    policy: str = "auto"
-    seed: int = 0
-    workers: int = 1
-    num_envs: int = 8
-    frames_per_batch: int = 25
-    segment: int = 2000
-    p_arm: float = 0.2
-    inject: str = "none"
-    noise: str = "sample"
-    noise_scale: float = 0.424
-    noise_std: list[float] = field(default_factory=lambda: [0.05, 0.3])
-    noise_corr: float = 0.8
-    progress: bool = True
-
-
-@dataclass
-class TrainSection:
-    steps: int = 300
-    steps_per_epoch: int = 100
-    checkpoint_every: int = 1
-    log_every: int = 100
-    batch_size: int = 256
-    ratio: float | str = 0.015  # a share, or natural
-    temperature: float = 1.0
-    reward_scale: float = 1.0
-    crash_oversample: int = 1
-    hidden: list[int] = field(default_factory=lambda: [256, 256])
-    num_threads: int = 1
-    engine: str = "stack"  # stack | fused | reference
-    precision: str = "fp32"  # fp32 | bf16 | auto (bf16 where it is native)
-    compile: bool = False
-    progress: bool = False
-    logger: str = "csv"
-    device: str = "cpu"  # cpu | cuda[:N] (docs/gpu.md); not part of the run folder's hash (runs resume across devices)
-
-
-@dataclass
-class EvalSection:
-    rooms: list[str] = field(default_factory=lambda: ["SEnv1", "SEnv2", "SEnv3"])
-    trials: int = 3
-    tasks: int = 10
-    max_steps: int = 0  # 0: the robot profile's
-    workers: int = 1
-
-
-@dataclass
-class SweepSection:
-    ratios: list[float | str] = field(default_factory=lambda: [0.0, 0.005, 0.015, 0.05, "natural"])
-    rooms: list[str] = field(default_factory=lambda: ["SEnv1", "SEnv2", "SEnv3"])
-    tasks: int = 20
-    seeds: list[int] = field(default_factory=list)  # empty: the comparison's seeds
-
-
-@dataclass
-class CompareConfig:
-    name: str = ""  # results/<name>; default: the budget name
-    budget: str = "demo"
-    mode: str = "compare"  # compare | sweep | both | train
-    description: str = ""
-    dataset: str = ""  # reuse this dataset folder instead of collecting
-    data_dir: str = ""  # where to collect; default data/compare_<name>_<hash>
-    run_root: str = ""  # default runs/compare_<name>_<hash>
-    demonstrator: list[str] = field(default_factory=lambda: ["results/demonstrator/demonstrator.pt",
-                                                             "runs/demonstrator/demonstrator.pt"])
-    methods: list[str] = field(default_factory=lambda: ["bc", "iql_dm", "iql_so", "iql_ca"])
-    seeds: list[int] = field(default_factory=lambda: [0])
-    robot: str = "turtlebot"
-    collect: CollectSection = field(default_factory=CollectSection)
-    train: TrainSection = field(default_factory=TrainSection)
-    select: str = "final"  # final | validation
-    select_rooms: list[str] = field(default_factory=lambda: ["SEnv1"])
-    select_tasks: int = 20
-    select_every: int = 0  # validation candidates: snapshots at multiples of this many updates + the final one (0: all)
-    eval: EvalSection = field(default_factory=EvalSection)
-    figure_room: str = "SEnv3"
-    n_boot: int = 4000
-    sweep: SweepSection = field(default_factory=SweepSection)
-    launcher: str = "local"  # local | ray: training stacks and policy x room evaluations as Ray tasks
-    ray: RaySettings = field(default_factory=RaySettings)
-
-
-DEFAULTS: dict = dataclasses.asdict(CompareConfig())
+DEFAULTS: dict = protocol.DEFAULTS  # every setting's default (fanav_trl.protocol.CompareConfig)
 
 
 def load_config(argv: list[str]) -> dict:
-    """Defaults <- ``recipes/configs/compare_<budget>.yaml`` <- ``key=value`` / ``section.key=value``."""
-    cfg = OmegaConf.to_container(merge_config(CompareConfig, argv, preset_key="budget", presets_dir=CONFIGS,
-                                              preset_pattern="compare_{}.yaml", default_preset="demo"))
-    check_config(cfg)
-    cfg["name"] = cfg["name"] or Path(cfg["budget"]).stem.removeprefix("compare_")
-    return cfg
-
-
-def check_config(cfg: dict) -> None:
-    bad = [m for m in cfg["methods"] if m not in METHODS]
-    if bad or not cfg["methods"]:
-        raise SystemExit(f"methods={cfg['methods']}: choose from {list(METHODS)}")
-    if not cfg["seeds"] or len(set(cfg["seeds"])) != len(cfg["seeds"]):
-        raise SystemExit(f"seeds={cfg['seeds']}: need a non-empty list of distinct ints")
-    for key, rho in [("train.ratio", cfg["train"]["ratio"])] + [("sweep.ratios", r) for r in cfg["sweep"]["ratios"]]:
-        if isinstance(rho, str) and rho != "natural":
-            raise SystemExit(f"setting {key}={rho!r}: expected a number or natural")
-    if cfg["train"]["engine"] not in ("stack", "fused", "reference"):
-        raise SystemExit(f"train.engine={cfg['train']['engine']!r}: use stack, fused or reference")
-    if cfg["select"] not in ("final", "validation"):
-        raise SystemExit(f"select={cfg['select']!r}: use final or validation")
-    every, t = int(cfg["select_every"]), cfg["train"]
-    if every < 0 or every % (int(t["checkpoint_every"]) * int(t["steps_per_epoch"])):
-        raise SystemExit(f"select_every={every}: use 0 (every snapshot) or a multiple of the snapshot interval, "
-                         f"train.checkpoint_every x steps_per_epoch = {t['checkpoint_every'] * t['steps_per_epoch']}")
-    if cfg["launcher"] not in ("local", "ray"):
-        raise SystemExit(f"launcher={cfg['launcher']!r}: use local or ray")
-    if cfg["mode"] not in ("compare", "sweep", "both", "train"):
-        raise SystemExit(f"mode={cfg['mode']!r}: use compare, sweep, both or train")
-    for k in ("trials", "tasks"):
-        if int(cfg["eval"][k]) < 1:
-            raise SystemExit(f"eval.{k}={cfg['eval'][k]} must be >= 1")
-    if cfg["dataset"] and not Path(cfg["dataset"]).is_dir():
-        raise SystemExit(f"dataset={cfg['dataset']!r} is not a folder; collect one (recipes/collect.py) or drop it")
+    """Defaults (:class:`fanav_trl.protocol.CompareConfig`) <- ``configs/compare_<budget>.yaml`` <- ``key=value``."""
+    return protocol.load_config(argv, CONFIGS)
 
 
 def published_runs_of(argv: list[str]) -> dict:
