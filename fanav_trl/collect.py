@@ -33,9 +33,11 @@ exactly the episodes of the committed segments; rerunning *the same command* reo
 (a different config is refused), skips the committed segments and redoes the interrupted one from
 its seeds.  Because a segment's content is a function of its seeds and of the committed state
 only, **a resumed run produces the same dataset, row for row, as an uninterrupted run with the same
-config** (tested in ``tests/test_collect.py``), on the same machine and library versions (floating
-point in PyBullet and numpy is not guaranteed identical across platforms).  The work lost by a kill
-is at most the current segment.
+config** (tested in ``tests/test_collect.py``), with the same library versions and numeric kernels:
+``recipes/collect.py`` runs under :data:`fanav_trl.kernels.PIN` (numpy, ATen and MKL at their AVX2
+kernels, so that an AVX-512 CPU computes what an AVX2 one does), the kernels in force are recorded in
+``metadata.json`` (``stats.kernels``), and resuming under other kernels is refused.  The work lost by
+a kill is at most the current segment.
 
 Targets: ``exp_target = round(total * exp_ratio)`` and ``col_target = total - exp_target`` rows;
 episodes are stored whole, so each side ends at its target plus less than one episode
@@ -62,6 +64,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fanav_trl import kernels
 from fanav_trl.injection import REGIMES, NearMissConfig, make_collect_env, make_collect_policy
 from fanav_trl.learn.data import OUTCOMES, DatasetError, DatasetWriter, EpisodeSplitter, check_dataset, library_versions
 from fanav_trl.noise_calibration import (
@@ -275,6 +278,7 @@ def summarize(stats: dict, counts: dict, targets: dict, cfg: CollectConfig | Non
     if cfg is not None:
         out["noise"] = noise_settings(cfg)
         out["calibration"] = calibration
+        out["kernels"] = kernels.in_force()  # fanav_trl.kernels: the numeric kernels the rows came from
     col, exp = counts["col"], counts["exp"]
     out["exp_col_ratio"] = exp / col if col else None
     return out
@@ -323,6 +327,7 @@ def run(cfg: CollectConfig) -> dict:
         except DatasetError as e:
             raise SystemExit(f"[collect] {e}") from None
         state = writer.state or {"segment": 0, "p_arm": cfg.p_arm if cfg.inject == "near_miss" else 0.0}
+        kernels.check_kernels((writer.stats or {}).get("kernels"), cfg.out)
         stats = load_stats(writer.stats)
         probe = cfg.probe or max(2 * cfg.segment, cfg.total // 10)
         bar = make_bar(cfg, writer.counts, targets)

@@ -50,6 +50,14 @@ action the env executed (the sampled one, not the policy's mean).
 * Either way, once a side reached its target its further episodes are dropped (not stored; counted
   in ``metadata.json`` ``stats.dropped``) until the other side reaches its own.
 
+The same rows on any x86-64 CPU
+-------------------------------
+The script first re-executes itself under :data:`fanav_trl.kernels.PIN` (numpy's, ATen's and MKL's
+AVX2 kernels; a CPU's own AVX-512 kernels round some results differently, and one differing bit
+changes a trajectory from that step on).  ``metadata.json`` records the kernels in force
+(``stats.kernels``); a resume under other kernels is refused.  ``FANAV_PIN_KERNELS=0`` collects
+with the CPU's own kernels.
+
 Calibration (``calibrate=1``)
 -----------------------------
 :func:`calibrate_noise` searches the noise level (``noise_scale`` for ``sample``, a factor on
@@ -93,6 +101,7 @@ from fanav_trl.collect import (  # noqa: E402, F401
     segment_seeds,
 )
 from fanav_trl.config import parse_config  # noqa: E402
+from fanav_trl.kernels import reexec_pinned  # noqa: E402
 from fanav_trl.noise_calibration import (  # noqa: E402, F401
     CALIBRATION_KIND,
     calibrate_noise,
@@ -114,4 +123,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    reexec_pinned()  # numpy / torch / MKL at their AVX2 kernels: the same rows on any x86-64 CPU (fanav_trl.kernels)
     raise SystemExit(main())

@@ -19,6 +19,7 @@ import pytest
 import torch
 from conftest import load_script
 
+from fanav_trl.kernels import PIN
 from fanav_trl.learn.data import OUTCOMES, check_dataset, episode_slices, load_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,10 +56,13 @@ def small_run():
 
 
 def _small_run(base):
+    # through the recipe, as a user runs it: under fanav_trl.kernels.PIN, like the killed and resumed run below
     out = base / "ds"
     t = time.time()
-    meta = collect.run(_cfg(out))
-    yield out, meta, time.time() - t
+    res = subprocess.run([sys.executable, str(ROOT / "recipes" / "collect.py"), f"out={out}", *SMALL], cwd=ROOT,
+                         capture_output=True, text=True, timeout=400)
+    assert res.returncode == 0, res.stderr[-2000:]
+    yield out, _meta(out), time.time() - t
 
 
 def test_small_collection_integrity(small_run):
@@ -103,6 +107,9 @@ def test_small_collection_integrity(small_run):
         meta["episodes"]["col"]
     assert 0.0 <= st["demonstrator_success_rate"] <= 1.0
     assert set(meta["versions"]) == {"torch", "torchrl", "tensordict", "numpy", "fanav_trl"}
+    # the recipe re-executed itself under the pinned kernels: no AVX-512 kernel, MKL's AVX2 branch
+    k = st["kernels"]
+    assert k["aten"] in ("AVX2", "DEFAULT") and k["numpy_avx512"] == [] and k["mkl_cbwr"] == "AVX2", k
     cfg = meta["config"]
     assert cfg["scenario"] == "SEnv1" and cfg["robot"] == "turtlebot" and cfg["policy"] == "expert"
     assert cfg["seed"] == 3 and cfg["inject"] == "near_miss"
@@ -116,7 +123,7 @@ def _meta(out):
         return None
 
 
-def test_kill_and_resume_gives_the_same_dataset(small_run, tmp_path):
+def test_kill_and_resume_gives_the_same_dataset(small_run, tmp_path, monkeypatch):
     ref_out, ref_meta, _ = small_run
     out = tmp_path / "ds"
     cmd = [sys.executable, str(ROOT / "recipes" / "collect.py"), f"out={out}", *SMALL]
@@ -145,6 +152,12 @@ def test_kill_and_resume_gives_the_same_dataset(small_run, tmp_path):
     assert killed["counts"] != ref_meta["counts"], (killed["counts"], ref_meta["counts"])
     # the killed folder holds whole committed episodes only
     check_dataset(out)
+    # resuming it in this (unpinned) process would join rows of other kernels: refused, nothing written
+    for k in PIN:
+        monkeypatch.delenv(k, raising=False)
+    with pytest.raises(SystemExit, match="was begun under other numeric kernels"):
+        collect.run(_cfg(out))
+    assert _meta(out) == killed
     # resume with the same command: continues, completes, equals the uninterrupted run row for row
     res = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=400)
     assert res.returncode == 0, res.stderr[-2000:]
