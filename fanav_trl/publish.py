@@ -88,9 +88,9 @@ def file_sha1(path: str | Path) -> str:
 def dataset_fingerprint(path: str | Path) -> str:
     """SHA-1 of a dataset folder's stored rows: every ``*.memmap`` file's relative path and bytes, in
     order (not ``metadata.json``, which holds creation times and absolute paths).  A collection is a
-    function of its seeds on one machine (:mod:`fanav_trl.collect`), so collecting again there gives the
-    same fingerprint; another CPU type may round the policy's float32 arithmetic differently and give
-    other rows (results/datasets/SEnv1_200k_rl/README.md), hence another fingerprint."""
+    function of its seeds and of the numeric kernels (:mod:`fanav_trl.collect`, :mod:`fanav_trl.kernels`),
+    so ``recipes/collect.py``, which pins the kernels at AVX2, gives the same fingerprint on any x86-64
+    CPU (an AVX-512 and an AVX2 machine gave the same one: results/datasets/SEnv1_200k_rl/README.md)."""
     root = Path(path)
     files = sorted(root.rglob("*.memmap"))
     if not files:
