@@ -12,7 +12,8 @@ and 180,019 / 20,009 on an AVX2 machine (``results/datasets/SEnv1_200k_rl/README
 numpy's ``X86_V3`` kernels, ATen's ``avx2`` kernels, MKL's AVX2 conditional-numerical-reproducibility
 branch and AVX2 instructions, oneDNN at AVX2.  The variables are read when the libraries load, so a
 process cannot pin itself after importing numpy or torch: :func:`reexec_pinned` re-executes the
-running script with them set (``recipes/collect.py`` does, first thing), and :func:`in_force` reports
+running script with them set (``recipes/collect.py`` does, first thing), :func:`call_pinned` runs one
+function in a fresh process under them (``recipes/compare.py``'s collection stage), and :func:`in_force` reports
 what the loaded libraries actually use, which the collection records in its metadata and compares on
 resume.  Set ``FANAV_PIN_KERNELS=0`` to collect with the CPU's own kernels.
 """
@@ -22,7 +23,7 @@ from __future__ import annotations
 import os
 import sys
 
-__all__ = ["PIN", "check_kernels", "in_force", "pinned", "reexec_pinned"]
+__all__ = ["PIN", "call_pinned", "check_kernels", "in_force", "pinned", "reexec_pinned"]
 
 #: environment that holds numpy, ATen, MKL and oneDNN at their AVX2 kernels (X86_V4 is numpy >= 2.3's
 #: name for the AVX-512 group; the older names are listed too, and numpy ignores names it does not dispatch)
@@ -50,6 +51,28 @@ def reexec_pinned() -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os.execve(sys.executable, list(sys.orig_argv), {**os.environ, **PIN})
+
+
+def call_pinned(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` in a fresh (spawned) process under :data:`PIN`, which imports numpy and torch
+    anew; returns its value or raises its exception (``SystemExit`` included).  Runs ``fn`` here when this
+    process is already pinned or ``FANAV_PIN_KERNELS=0``.  ``fn`` and its arguments must be picklable."""
+    if os.environ.get(SWITCH, "1") == "0" or pinned():
+        return fn(*args, **kwargs)
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    saved = {k: os.environ.get(k) for k in PIN}
+    os.environ.update(PIN)  # the child's environment at spawn; this process's loaded libraries keep theirs
+    try:
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            return pool.submit(fn, *args, **kwargs).result()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def in_force() -> dict:

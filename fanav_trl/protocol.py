@@ -210,11 +210,13 @@ def stage_data(cfg: dict) -> tuple[str, dict]:
     path = data_path(cfg)
     if not cfg["dataset"]:
         from fanav_trl.collect import CollectConfig, run
+        from fanav_trl.kernels import call_pinned
 
         c = cfg["collect"]
         demonstrator = next((p for p in cfg["demonstrator"] if Path(p).is_file()), cfg["demonstrator"][0])
-        run(CollectConfig(out=path, robot=cfg["robot"], demonstrator=demonstrator,  # the section: its fields
-                          **{**c, "noise_std": tuple(c["noise_std"])}))
+        # in a process under the AVX2 kernel pin, as recipes/collect.py: the same rows on any x86-64 CPU
+        call_pinned(run, CollectConfig(out=path, robot=cfg["robot"], demonstrator=demonstrator,
+                                       **{**c, "noise_std": tuple(c["noise_std"])}))  # the section: its fields
     if not (Path(path) / "metadata.json").is_file():
         raise SystemExit(f"dataset={path}: no metadata.json there, so not a dataset folder of recipes/collect.py; "
                          f"collect one or point dataset= at one")

@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from fanav_trl.kernels import PIN, SWITCH, check_kernels, in_force, pinned
+from fanav_trl.kernels import PIN, SWITCH, call_pinned, check_kernels, in_force, pinned
 
 CHILD = """
 import json, sys
@@ -64,3 +64,15 @@ def test_resume_under_other_kernels_is_refused_in_one_line():
                                          r"recipes/collect.py") as ei:
         check_kernels(other, "data/x")
     assert "\n" not in str(ei.value)
+
+
+def test_call_pinned_runs_in_a_pinned_child_and_restores_this_environment(monkeypatch):
+    for k in (*PIN, SWITCH):
+        monkeypatch.delenv(k, raising=False)
+    k = call_pinned(in_force)
+    assert k["aten"] in ("AVX2", "DEFAULT") and k["numpy_avx512"] == [] and k["mkl_cbwr"] == "AVX2", k
+    assert not any(v in os.environ for v in PIN)  # this process's environment as it was
+    with pytest.raises(SystemExit, match="was begun under other numeric kernels"):  # the child's exit, here
+        call_pinned(check_kernels, {"aten": "NONE"}, "data/x")
+    monkeypatch.setenv(SWITCH, "0")
+    assert call_pinned(in_force)["mkl_cbwr"] == ""  # switched off: in this process
