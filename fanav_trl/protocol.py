@@ -201,10 +201,6 @@ def data_path(cfg: dict) -> str:
     return cfg["dataset"] or cfg["data_dir"] or f"data/compare_{Path(cfg['name']).name}_{tag}"
 
 
-
-
-
-
 def stage_data(cfg: dict) -> tuple[str, dict]:
     """The dataset folder (reused or collected) and its metadata."""
     path = data_path(cfg)
@@ -331,7 +327,6 @@ def save_figure(folder: Path, cfg: dict, evals: dict) -> Path | None:
     scenario = load_scenario(dict(zip(rooms, cfg["eval"]["rooms"]))[room])
     return save_method_panels(folder / f"fig5_{room}.png", scenario, panels,
                               title=f"{room}: all {n_tasks} evaluation tasks, seed {cfg['seeds'][0]} of each method")
-
 
 
 def eval_kwargs(cfg: dict) -> dict:

@@ -316,3 +316,22 @@ def test_command_line_settings_are_typed_and_bad_ones_refused():
         with pytest.raises(SystemExit, match=match) as err:
             compare.load_config(argv)
         assert "\n" not in str(err.value)
+
+
+def test_the_collection_stage_collects_under_the_kernel_pin(tmp_path, monkeypatch):
+    """Without dataset= the comparison collects, in a child process under fanav_trl.kernels.PIN (as
+    recipes/collect.py does), whatever kernels this process runs with."""
+    from fanav_trl import protocol
+    from fanav_trl.kernels import PIN, SWITCH
+
+    for k in (*PIN, SWITCH):
+        monkeypatch.delenv(k, raising=False)
+    cfg = compare.load_config([f"data_dir={tmp_path / 'ds'}", "collect.policy=expert", "collect.noise=none",
+                               "collect.inject=near_miss", "collect.total=300", "collect.num_envs=2",
+                               "collect.segment=200", "collect.seed=3", "collect.progress=false"])
+    path, meta = protocol.stage_data(cfg)
+    assert Path(path) == tmp_path / "ds" and meta["complete"]
+    assert meta["counts"]["exp"] >= 270 and meta["counts"]["col"] >= 30  # 9:1 of 300 rows, whole episodes
+    k = meta["stats"]["kernels"]
+    assert k["aten"] in ("AVX2", "DEFAULT") and k["numpy_avx512"] == [] and k["mkl_cbwr"] == "AVX2", k
+    assert not any(v in __import__("os").environ for v in PIN)
