@@ -8,6 +8,8 @@ pairing order), and the room names to tabulate.  Rows are keyed by each method's
 * :func:`rates_table` -- the paper's Table III: per room mean +- *population* std over the seeds x
   trials rates (one seed: exactly the paper's std over its 3 trials), and ``Overall`` as the paper;
   :func:`side_by_side` puts the paper's own rows (``results/paper/table3.csv``) beside ours;
+* :func:`per_model_table` / :func:`per_model_note` -- the paper's aggregation: one trained model per
+  row, mean +- std over *its* trials only, and how far that one-model number moves between seeds;
 * :func:`ci_table` / :func:`write_ci` -- the same rates with 95% bootstrap intervals
   (:func:`fanav_trl.stats.rate_interval`: seeds, then the tasks of every trial, resampled);
 * :func:`paired_rows` / :func:`write_paired` -- per-task paired differences of every method against
@@ -61,7 +63,8 @@ from fanav_trl.stats import (
     room_rates,
 )
 
-__all__ = ["OUTCOME_KEYS", "display_name", "outcome_stack", "rates_table", "side_by_side", "ci_table", "write_ci",
+__all__ = ["OUTCOME_KEYS", "display_name", "outcome_stack", "rates_table", "side_by_side", "per_model_table",
+           "per_model_note", "ci_table", "write_ci",
            "paired_rows", "resolution_note", "write_paired", "write_tables", "sweep_row", "write_sweep", "bc_check",
            "bc_line", "episodes_json", "rooms_line"]
 
@@ -117,6 +120,37 @@ def side_by_side(ours: dict, paper_path: str | Path) -> tuple[dict, str]:
         if m in paper and all(r in paper[m] for r in rooms):
             both[f"{m} (paper)"] = {r: paper[m][r] for r in rooms}
     return both, PAPER_NOTE
+
+
+def per_model_table(evals: Evals, rooms: Sequence[str], seeds: Sequence[int]) -> dict:
+    """The paper's aggregation of Table III (one policy per method, mean +- population std over its
+    trials): ``"<method> seed <s>"`` -> room / ``Overall`` -> metric -> (mean, std over that seed's
+    trials), one row per trained model (``seeds``: the training seed of each result, in order)."""
+    out = {}
+    for m, results in evals.items():
+        if len(results) != len(seeds):
+            raise ValueError(f"{m}: {len(results)} results for {len(seeds)} seeds {list(seeds)}")
+        for s, r in zip(seeds, results, strict=True):
+            out[f"{display_name(m)} seed {s}"] = rates_table({m: [r]}, rooms)[display_name(m)]
+    return out
+
+
+def per_model_note(per_model: dict, ours: dict) -> str:
+    """One line per method: the range over its seeds of the one-model Overall SR / CR (what a table of
+    one model per method reports) beside our pooled rate, and the one-model std (trials only)."""
+    lines = []
+    for m, pooled in ours.items():
+        rows = [v["Overall"] for k, v in per_model.items() if k.rsplit(" seed ", 1)[0] == m]
+        if not rows:
+            continue
+        sr = [r["SR"][0] for r in rows]
+        cr = [r["CR"][0] for r in rows]
+        sd = float(np.mean([r["CR"][1] for r in rows]))
+        lines.append(f"- {m}: one model's Overall SR {min(sr):.1f}-{max(sr):.1f}, CR {min(cr):.1f}-{max(cr):.1f} "
+                     f"over {len(rows)} seeds (pooled over seeds: SR {pooled['Overall']['SR'][0]:.1f}, CR "
+                     f"{pooled['Overall']['CR'][0]:.1f}); a one-model CR std (its trials only) of {sd:.1f} on average, "
+                     f"against {pooled['Overall']['CR'][1]:.1f} over seeds x trials")
+    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------------------- intervals
@@ -222,22 +256,29 @@ def write_paired(folder: str | Path, rows: Sequence[dict], rooms: Sequence[str],
 
 
 def write_tables(folder: str | Path, evals: Evals, rooms: Sequence[str], *, name: str, shape: str, n_boot: int,
-                 paper_path: str | Path) -> tuple[dict, dict[str, str]]:
+                 paper_path: str | Path, seeds: Sequence[int] | None = None) -> tuple[dict, dict[str, str]]:
     """Every table of one comparison into ``folder``: ``table.csv`` (:func:`rates_table`),
-    ``table_with_paper.csv`` (:func:`side_by_side` with ``paper_path``), ``table_ci.*`` and, where a
-    baseline is present, ``paired.*`` with the :func:`resolution_note`.  ``name`` and ``shape`` (e.g.
-    ``"1 seed(s) x 3 trials x 10 tasks per room"``) go into the titles.
+    ``table_with_paper.csv`` (:func:`side_by_side` with ``paper_path``), ``table_per_model.csv``
+    (:func:`per_model_table`, the paper's aggregation; ``seeds`` name its rows, default 0, 1, ...),
+    ``table_ci.*`` and, where a baseline is present, ``paired.*`` with the :func:`resolution_note`.
+    ``name`` and ``shape`` (e.g. ``"1 seed(s) x 3 trials x 10 tasks per room"``) go into the titles.
 
-    Returns our rates table and the Markdown blocks ``ours``, ``both``, ``paper_note``, ``ci`` and
-    ``paired`` (``""`` without a baseline).
+    Returns our rates table and the Markdown blocks ``ours``, ``both``, ``paper_note``, ``per_model``,
+    ``ci`` and ``paired`` (``""`` without a baseline).
     """
     folder = Path(folder)
     ours = rates_table(evals, rooms)
     write_table(folder / "table.csv", ours)
+    seeds = list(range(len(next(iter(evals.values()))))) if seeds is None else list(seeds)
+    per_model = per_model_table(evals, rooms, seeds)
+    write_table(folder / "table_per_model.csv", per_model)
     both, paper_note = side_by_side(ours, paper_path)
     write_table(folder / "table_with_paper.csv", both)
     md = {"ours": format_table(ours, title=f"Ours ({name}: {shape}; mean ± population std over seeds x trials)"),
-          "both": format_table(both, title="Ours beside the paper's Table III"), "paper_note": paper_note}
+          "both": format_table(both, title="Ours beside the paper's Table III"), "paper_note": paper_note,
+          "per_model": format_table(per_model, title="The paper's aggregation: one trained model per row, mean ± "
+                                                     "population std over its own trials (the paper reports one "
+                                                     "such row per method)") + "\n\n" + per_model_note(per_model, ours)}
     md["ci"] = write_ci(folder, ci_table(evals, rooms, n_boot),
                         f"Ours with 95% bootstrap intervals (seeds, then the tasks of every trial, resampled); {shape}")
     rows = paired_rows(evals, rooms, n_boot)

@@ -17,7 +17,8 @@ tasks only (``select``, ``select_every``), publication of the selected actors (`
 :mod:`fanav_trl.publish`: a run published with the same dataset content and settings is not trained
 again, in any clone, so a comparison can be built method by method over several sittings), and one
 evaluation of each on the evaluation trials.  ``results/<name>/`` gets Table III's shape with the
-paper's rows beside ours (``table.*``), bootstrap intervals (``table_ci.*``), paired differences
+paper's rows beside ours (``table.*``), one row per trained model as the paper aggregates
+(``table_per_model.csv``), bootstrap intervals (``table_ci.*``), paired differences
 (``paired.*``), the Fig.-5 panels, ``episodes.json``, ``summary.json`` (counts, selection, every
 sitting's runs and timings), ``config.yaml`` and ``command.txt``.  ``mode=sweep``: IQL-CA over
 ``sweep.ratios`` on validation tasks (``sweep.*``); ``mode=train``: stages 1-2 timed
@@ -135,7 +136,7 @@ def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
     e = cfg["eval"]
     shape = f"{len(cfg['seeds'])} seed(s) x {e['trials']} trials x {e['tasks']} tasks per room"
     ours, md = report.write_tables(folder, evals, rooms, name=cfg["name"], shape=shape, n_boot=int(cfg["n_boot"]),
-                                   paper_path=PAPER_TABLE)
+                                   paper_path=PAPER_TABLE, seeds=cfg["seeds"])
     fig = save_figure(folder, cfg, evals)
     # BC must be credible: within ~10 points of the data policy's own success rate in SEnv1
     demo_sr = meta.get("stats", {}).get("demonstrator_success_rate")
@@ -167,7 +168,8 @@ def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
         f"({dataset}), {cfg['train']['steps']} updates, seeds {cfg['seeds']}, {shape}; {sel_line}. "
         f"Wall time {timings['total_s']:.0f} s (data {timings['data_s']:.0f}, train {timings['train_s']:.0f}, "
         f"selection {timings['select_s']:.0f}, evaluation {timings['eval_s']:.0f}).",
-        report.rooms_line(rooms, ROOT), md["ours"], md["both"] + "\n\n" + md["paper_note"], md["ci"], md["paired"],
+        report.rooms_line(rooms, ROOT), md["ours"], md["both"] + "\n\n" + md["paper_note"], md["per_model"], md["ci"],
+        md["paired"],
         bc_line,
         f"![Fig. 5]({fig.name})" if fig else "", f"Command: `{(folder / 'command.txt').read_text().strip()}`")
         if x)

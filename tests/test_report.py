@@ -174,7 +174,11 @@ def test_write_tables_writes_every_table_of_a_comparison(tmp_path):
     shape = "2 seed(s) x 2 trials x 5 tasks per room"
     ours, md = report.write_tables(tmp_path, EVALS, ROOMS, name="t", shape=shape, n_boot=100, paper_path=PAPER)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["paired.csv", "paired.md", "table.csv", "table_ci.csv",
-                                                           "table_ci.md", "table_with_paper.csv"]
+                                                           "table_ci.md", "table_per_model.csv",
+                                                           "table_with_paper.csv"]
+    assert list(read_table(tmp_path / "table_per_model.csv")) == ["BC seed 0", "BC seed 1", "IQL-CA seed 0",
+                                                                  "IQL-CA seed 1"]
+    assert "| BC seed 1 |" in md["per_model"] and "- IQL-CA: one model's" in md["per_model"]
     assert read_table(tmp_path / "table.csv")["BC"]["SEnv1"]["CR"] == (15.0, round(275 ** 0.5, 2))
     assert ours == report.rates_table(EVALS, ROOMS)
     assert md["ours"].startswith(f"**Ours (t: {shape}; mean ± population std over seeds x trials)**")
@@ -185,3 +189,22 @@ def test_write_tables_writes_every_table_of_a_comparison(tmp_path):
     _, md2 = report.write_tables(tmp_path / "x", {"iql_ca": EVALS["iql_ca"]}, ROOMS, name="t", shape=shape,
                                  n_boot=50, paper_path=PAPER)
     assert md2["paired"] == "" and not (tmp_path / "x" / "paired.csv").exists()
+
+
+def test_per_model_table_is_the_papers_aggregation_one_model_per_row():
+    t = report.per_model_table(EVALS, ROOMS, seeds=[3, 7])
+    assert list(t) == ["BC seed 3", "BC seed 7", "IQL-CA seed 3", "IQL-CA seed 7"]
+    # BC seed 3, SEnv1: its 2 trials succeed 5 and 4 of 5 -> 100, 80 % -> 90 +- 10 (std over its trials only)
+    assert t["BC seed 3"]["SEnv1"]["SR"] == pytest.approx((90.0, 10.0))
+    assert t["BC seed 3"]["SEnv1"]["CR"] == pytest.approx((10.0, 10.0))  # 0 and 1 collisions
+    assert t["BC seed 7"]["SEnv1"]["SR"] == pytest.approx((70.0, 10.0))  # 3 and 4
+    assert t["BC seed 7"]["SEnv1"]["CR"] == pytest.approx((20.0, 20.0))  # 2 and 0
+    assert t["BC seed 3"]["Overall"]["SR"] == pytest.approx((45.0, 5.0))  # SEnv2 always collides: (90 + 0) / 2
+    note = report.per_model_note(t, report.rates_table(EVALS, ROOMS))
+    # one model's Overall: SR 45 (seed 3) / 35 (seed 7), CR 55 / 60; pooled SR 40, CR (15 + 100) / 2 = 57.5;
+    # one-model CR stds (10 + 0) / 2 = 5 and (20 + 0) / 2 = 10 -> 7.5; pooled (sqrt(275) + 0) / 2 = 8.3
+    assert note.splitlines()[0] == ("- BC: one model's Overall SR 35.0-45.0, CR 55.0-60.0 over 2 seeds (pooled over "
+                                    "seeds: SR 40.0, CR 57.5); a one-model CR std (its trials only) of 7.5 on "
+                                    "average, against 8.3 over seeds x trials")
+    with pytest.raises(ValueError, match=r"bc: 2 results for 3 seeds \[0, 1, 2\]"):
+        report.per_model_table(EVALS, ROOMS, seeds=[0, 1, 2])
