@@ -51,9 +51,10 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
-from fanav_trl.keys import ACTION, OBSERVATION
+from fanav_trl.keys import ACTION, GOAL, OBSERVATION, POSE, VELOCITY
 
-__all__ = ["SafetyShield", "OffsetCandidates", "PolicyCandidates", "IQLScore", "INTERVENED", "SHIELD_RISK"]
+__all__ = ["SafetyShield", "OffsetCandidates", "PolicyCandidates", "IQLScore", "InterventionCounter", "INTERVENED",
+           "SHIELD_RISK"]
 
 INTERVENED = "shield_intervened"
 SHIELD_RISK = "shield_risk"
@@ -259,3 +260,32 @@ class SafetyShield(TensorDictModuleBase):
             tensordict.set(self.risk_key, score[:, :1].reshape(*lead, 1))
         return tensordict
 
+
+class InterventionCounter:
+    """A policy for :class:`~fanav_trl.evaluate.Evaluator` that wraps ``policy`` (a :class:`SafetyShield` or
+    any actor) and counts the robot-steps it is called on and the shield's interventions (``steps``,
+    ``interventions``, ``rate`` in %); with ``keep``, also the states it sees (observation, pose,
+    velocity, goal in world xy), for branched rollouts from them."""
+
+    def __init__(self, policy, keep: bool = False):
+        self.policy, self.keep = policy, keep
+        self.obs_dim = getattr(policy, "obs_dim", None) or (getattr(policy, "fanav_config", None) or {}).get("obs_dim")
+        self.steps = self.interventions = 0
+        self.states: list[dict[str, torch.Tensor]] = []
+
+    @property
+    def rate(self) -> float:
+        return 100.0 * self.interventions / max(self.steps, 1)
+
+    def __call__(self, td):
+        if self.keep:
+            pose, goal = td.get(POSE).double(), td.get(GOAL).double()
+            heading = pose[:, 2] + goal[:, 1]
+            gxy = torch.stack([pose[:, 0] + goal[:, 0] * heading.cos(), pose[:, 1] + goal[:, 0] * heading.sin()], 1)
+            self.states.append({"obs": td.get(OBSERVATION).clone(), "pose": pose, "vel": td.get(VELOCITY).double(),
+                                "goal_xy": gxy})
+        td = self.policy(td)
+        self.steps += int(td.batch_size.numel())
+        if INTERVENED in td.keys():
+            self.interventions += int(td.get(INTERVENED).sum())
+        return td

@@ -54,9 +54,15 @@ from fanav_trl.config import parse_config  # noqa: E402
 from fanav_trl.diagnostics import load_run, near_obstacle  # noqa: E402
 from fanav_trl.evaluate import Evaluator, load_policy  # noqa: E402
 from fanav_trl.files import atomic_write  # noqa: E402
-from fanav_trl.keys import ACTION, GOAL, OBSERVATION, POSE, VELOCITY  # noqa: E402
+from fanav_trl.keys import ACTION, OBSERVATION  # noqa: E402
 from fanav_trl.learn.risk import load_risk_critic  # noqa: E402
-from fanav_trl.shield import INTERVENED, IQLScore, OffsetCandidates, PolicyCandidates, SafetyShield  # noqa: E402
+from fanav_trl.shield import (  # noqa: E402
+    InterventionCounter,
+    IQLScore,
+    OffsetCandidates,
+    PolicyCandidates,
+    SafetyShield,
+)
 from fanav_trl.sim.env import NavSim  # noqa: E402
 
 
@@ -91,34 +97,10 @@ def parse(argv: list[str]) -> Config:
     return cfg
 
 
-class Counting:
-    """Wraps a policy for the Evaluator; counts robot-steps and shield interventions (running robots only)
-    and, if ``keep``, the states it is called on (observation, pose, velocity, goal in world xy)."""
-
-    def __init__(self, policy, keep: bool = False):
-        self.policy, self.keep = policy, keep
-        self.obs_dim = getattr(policy, "obs_dim", None) or (getattr(policy, "fanav_config", None) or {}).get("obs_dim")
-        self.steps = self.interventions = 0
-        self.states: list[dict[str, torch.Tensor]] = []
-
-    def __call__(self, td):
-        if self.keep:
-            pose, goal = td.get(POSE).double(), td.get(GOAL).double()
-            heading = pose[:, 2] + goal[:, 1]
-            gxy = torch.stack([pose[:, 0] + goal[:, 0] * heading.cos(), pose[:, 1] + goal[:, 0] * heading.sin()], 1)
-            self.states.append({"obs": td.get(OBSERVATION).clone(), "pose": pose, "vel": td.get(VELOCITY).double(),
-                                "goal_xy": gxy})
-        td = self.policy(td)
-        self.steps += int(td.batch_size.numel())
-        if INTERVENED in td.keys():
-            self.interventions += int(td.get(INTERVENED).sum())
-        return td
-
-
 def evaluate(policy, cfg: Config, room: str, keep: bool = False):
     ev = Evaluator(scenarios=[room], trials=1, tasks=cfg.tasks, split="validation", robot=cfg.robot,
                    max_steps=cfg.max_steps or None, keep_trajectories=False, seed=cfg.seed)
-    counted = Counting(policy, keep)
+    counted = InterventionCounter(policy, keep)
     return ev(counted), counted
 
 

@@ -4,6 +4,7 @@ the fixed candidate set is the documented one, and bad settings get one-line err
 from __future__ import annotations
 
 import doctest
+import json
 import math
 
 import pytest
@@ -255,3 +256,45 @@ def test_shield_validation_recipe_smoke(tmp_path):
     assert (tmp_path / "out" / "table.md").is_file() and (tmp_path / "out" / "selected.json").is_file()
     with pytest.raises(ValueError, match="outside the score's range"):
         sv.main([*argv[:-1], "eps=[1.5]", f"out={tmp_path / 'bad'}"])
+
+
+def _published(tmp_path):
+    """A results folder with two published BC actors (as recipes/compare.py leaves it) and a risk critic."""
+    from fanav_trl.learn.models import save_actor
+    from fanav_trl.learn.risk import save_risk_critic
+
+    actors = tmp_path / "res" / "actors"
+    actors.mkdir(parents=True)
+    torch.manual_seed(0)
+    for s in (0, 1):
+        save_actor(make_actor(40, LOW, HIGH, hidden=(16,)), actors / f"bc_seed{s}.pt")
+    (actors / "selection.json").write_text(json.dumps({f"bc_seed{s}.pt": {"method": "bc", "seed": s} for s in (0, 1)}))
+    save_risk_critic(RiskCritic([make_risk_network(40, 2, (16,))], obs_dim=40), tmp_path / "risk.pt")
+    return tmp_path / "res", tmp_path / "risk.pt"
+
+
+def test_shield_trials_pairs_each_seed_with_its_actor_alone(tmp_path, monkeypatch):
+    from conftest import load_script
+
+    st = load_script("recipes/shield_trials.py", "shield_trials")
+    res, risk = _published(tmp_path)
+    sel = tmp_path / "selected.json"
+    argv = [f"results={res}", f"risk={risk}", f"selected={sel}", "rooms=SEnv3", "trials=1", "tasks=3",
+            "max_steps=15", "n_boot=50", f"out={tmp_path / 'out'}"]
+    with pytest.raises(SystemExit, match="no such file; run recipes/shield_validation.py first"):
+        st.main(argv)
+    sel.write_text(json.dumps({"risk": {"label": None, "why": "no eps keeps the actor's Overall SR"}}))
+    with pytest.raises(SystemExit, match="no eps of the risk scorer was selected"):
+        st.main(argv)
+    # eps just below 1: a random risk critic (about 0.5 everywhere) never reaches it, so the shield never
+    # intervenes and each seed's shielded episodes are its actor's own, task for task: every difference is 0
+    sel.write_text(json.dumps({"risk": {"label": "risk_eps0.999999"}}))
+    rows = st.main(argv)["bc"]
+    assert rows["eps"] == 0.999999 and rows["seeds"] == [0, 1]
+    assert rows["intervention_rate_pct"] == [0.0, 0.0]
+    assert rows["rates"]["BC"] == rows["rates"]["BC + shield"]
+    assert all(v == (0.0, 0.0, 0.0) for v in rows["paired"].values()), rows["paired"]
+    assert len(list((res / "actors").glob("bc_seed*.eval_*.json"))) == 2  # the actors alone: the comparison's cache
+    # a rerun reads every evaluation from disk
+    monkeypatch.setattr(st.Evaluator, "__call__", lambda *a, **k: pytest.fail("evaluated again"))
+    assert st.main(argv)["bc"]["rates"] == rows["rates"]
