@@ -228,4 +228,35 @@ def save_sweep_figure(path: str | os.PathLike, rows: Sequence[dict], *, dpi: int
     return path
 
 
-__all__ += ["save_method_panels", "result_panels", "save_sweep_figure"]
+__all__ += ["save_method_panels", "result_panels", "save_sweep_figure", "save_tradeoff_figure"]
+
+
+def save_tradeoff_figure(path: str | os.PathLike, points: dict, rooms: Sequence[str], *, title: str = "",
+                         dpi: int = 120) -> Path:
+    """The safety / success trade-off: SR against CR (both with their intervals), one panel per room.
+
+    ``points``: label (a method, or a method with the shield) -> ``"<room> SR"`` / ``"<room> CR"`` ->
+    (mean, lo, hi) in % (``recipes/shield_trials.py``'s rates); ``rooms``: the panels, e.g.
+    ``["SEnv1", "SEnv2", "SEnv3", "Overall"]``.  Returns the written path.
+    """
+    if not points or not rooms:
+        raise ValueError("save_tradeoff_figure needs at least one point and one room")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(1, len(rooms), figsize=(3.2 * len(rooms), 3.2), squeeze=False)
+    for ax, room in zip(axes[0], rooms, strict=True):
+        for k, (label, rates) in enumerate(points.items()):
+            (cr, cr_lo, cr_hi), (sr, sr_lo, sr_hi) = rates[f"{room} CR"], rates[f"{room} SR"]
+            ax.errorbar([cr], [sr], xerr=[[cr - cr_lo], [cr_hi - cr]], yerr=[[sr - sr_lo], [sr_hi - sr]],
+                        marker="os^Dv"[k % 5], capsize=3, label=label)
+        ax.set_title(room)
+        ax.set_xlabel("collision rate CR [%]")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("success rate SR [%]")
+    axes[0][-1].legend(fontsize=8, loc="lower left")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path

@@ -22,7 +22,8 @@ Every setting is a field of :class:`Config` (``key=value``, :func:`fanav_trl.con
   seeds then tasks (:func:`fanav_trl.stats.paired_difference`).
 
 Output in ``out``: ``<method>_seed<s>.json`` (the shielded policy's :class:`~fanav_trl.evaluate.EvalResult`
-with its interventions; a rerun skips those on disk), ``table.md``, ``rates.json``, ``config.json``.
+with its interventions; a rerun skips those on disk), ``table.md``, ``rates.json``, ``tradeoff.png`` (SR
+against CR per room with intervals, :func:`fanav_trl.plots.save_tradeoff_figure`), ``config.json``.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from fanav_trl.evaluate import EvalResult, Evaluator, evaluate_cached, load_poli
 from fanav_trl.files import atomic_write  # noqa: E402
 from fanav_trl.learn.methods import METHODS  # noqa: E402
 from fanav_trl.learn.risk import load_risk_critic  # noqa: E402
+from fanav_trl.plots import save_tradeoff_figure  # noqa: E402
 from fanav_trl.report import OUTCOME_KEYS, outcome_stack  # noqa: E402
 from fanav_trl.shield import InterventionCounter, OffsetCandidates, SafetyShield  # noqa: E402
 from fanav_trl.stats import overall_paired_difference, overall_rate_interval, paired_difference, rate_interval  # noqa: E402
@@ -161,6 +163,9 @@ def main(argv: list[str] | None = None) -> dict:
             f"{r} {v:+.0f} %" if v is not None else f"{r} n/a (no collision alone)" for r, v in rel.items()),
             f"Intervention rate per seed (% of robot-steps): {', '.join(f'{x:.2f}' for x in rates)} "
             f"(mean {float(np.mean(rates)):.2f})", ""]
+    points = {label: rates for row in rows.values() for label, rates in row["rates"].items()}
+    save_tradeoff_figure(out / "tradeoff.png", points, [*cfg.rooms, "Overall"],
+                         title=f"SR against CR on the evaluation trials, 95% bootstrap (shield eps {eps:g})")
     (out / "rates.json").write_text(json.dumps(rows, indent=1) + "\n")
     (out / "table.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))

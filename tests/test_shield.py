@@ -295,6 +295,7 @@ def test_shield_trials_pairs_each_seed_with_its_actor_alone(tmp_path, monkeypatc
     assert rows["rates"]["BC"] == rows["rates"]["BC + shield"]
     assert all(v == (0.0, 0.0, 0.0) for v in rows["paired"].values()), rows["paired"]
     assert len(list((res / "actors").glob("bc_seed*.eval_*.json"))) == 2  # the actors alone: the comparison's cache
+    assert (tmp_path / "out" / "tradeoff.png").stat().st_size > 1000
     # a rerun reads every evaluation from disk
     monkeypatch.setattr(st.Evaluator, "__call__", lambda *a, **k: pytest.fail("evaluated again"))
     assert st.main(argv)["bc"]["rates"] == rows["rates"]
