@@ -20,6 +20,9 @@ Every setting is a field of :class:`Config` (``key=value``, :func:`fanav_trl.con
   comparison's cache beside the actor is read, not recomputed).
 * Paired per task (seed i shielded against seed i alone, the same trials and tasks), 95% bootstrap over
   seeds then tasks (:func:`fanav_trl.stats.paired_difference`).
+* The shielded policy runs room by room (:func:`fanav_trl.launch.merge_rooms` joins the rooms, as the
+  Ray launcher does), so the shield's intervention rate (% of robot-steps whose action it replaced) is
+  counted per room.
 
 Output in ``out``: ``<method>_seed<s>.json`` (the shielded policy's :class:`~fanav_trl.evaluate.EvalResult`
 with its interventions; a rerun skips those on disk), ``table.md``, ``rates.json``, ``tradeoff.png`` (SR
@@ -42,6 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from fanav_trl.config import parse_config  # noqa: E402
 from fanav_trl.evaluate import EvalResult, Evaluator, evaluate_cached, load_policy  # noqa: E402
 from fanav_trl.files import atomic_write  # noqa: E402
+from fanav_trl.launch import merge_rooms  # noqa: E402
 from fanav_trl.learn.methods import METHODS  # noqa: E402
 from fanav_trl.learn.risk import load_risk_critic  # noqa: E402
 from fanav_trl.plots import save_tradeoff_figure  # noqa: E402
@@ -112,26 +116,34 @@ def main(argv: list[str] | None = None) -> dict:
     rows, md = {}, []
     for m, per in files.items():
         alone = evaluate_cached([p for _, p in per], **kwargs)
-        shielded, rates = [], []
+        shielded, rates, room_rates_ = [], [], []
         for s, path in per:
             done = out / f"{m}_seed{s}.json"
             if done.is_file():
                 saved = json.loads(done.read_text())
                 shielded.append(EvalResult.from_json(saved["result"]))
                 rates.append(saved["intervention_rate"])
+                room_rates_.append(saved.get("per_room"))  # None: written before rooms were counted apart
                 continue
             actor = load_policy(path)
             lo, hi = actor.fanav_config["action_low"], actor.fanav_config["action_high"]
-            policy = InterventionCounter(SafetyShield(actor, risk, eps, OffsetCandidates(lo, hi)))
+            shield = SafetyShield(actor, risk, eps, OffsetCandidates(lo, hi))
             t0 = time.perf_counter()
-            res = Evaluator(**kwargs)(policy)
-            atomic_write(done, lambda tmp, r=res, c=policy: Path(tmp).write_text(json.dumps(
-                {"result": r.to_json(), "intervention_rate": c.rate, "steps": c.steps,
-                 "interventions": c.interventions, "eps": eps})))
+            parts, counts = [], {}
+            for room in cfg.rooms:  # room by room (the same episodes as all rooms at once), counting each
+                counter = InterventionCounter(shield)
+                parts.append(Evaluator(**{**kwargs, "scenarios": [room]})(counter))
+                counts[room] = {"steps": counter.steps, "interventions": counter.interventions, "rate": counter.rate}
+            res = merge_rooms(parts)
+            steps = sum(c["steps"] for c in counts.values())
+            rate = 100.0 * sum(c["interventions"] for c in counts.values()) / max(steps, 1)
+            atomic_write(done, lambda tmp, r=res, c=counts, x=rate: Path(tmp).write_text(json.dumps(
+                {"result": r.to_json(), "intervention_rate": x, "per_room": c, "eps": eps})))
             shielded.append(res)
-            rates.append(policy.rate)
+            rates.append(rate)
+            room_rates_.append(counts)
             print(f"[shield_trials] {m} seed {s} + shield (eps {eps:g}): {time.perf_counter() - t0:.0f} s, "
-                  f"intervened on {policy.rate:.2f} % of robot-steps")
+                  f"intervened on {rate:.2f} % of robot-steps")
         name = METHODS[m].display
         table = {}
         for label, results in ((name, alone), (f"{name} + shield", shielded)):
@@ -149,8 +161,11 @@ def main(argv: list[str] | None = None) -> dict:
             diff[f"Overall {metric}"] = overall_paired_difference(a, b, n_boot=cfg.n_boot)
         rel = {r: (None if table[name][f"{r} CR"][0] == 0 else
                    100.0 * diff[f"{r} CR"][0] / table[name][f"{r} CR"][0]) for r in [*cfg.rooms, "Overall"]}
+        by_room = ({r: float(np.mean([c[r]["rate"] for c in room_rates_])) for r in cfg.rooms}
+                   if all(room_rates_) else None)
         rows[m] = {"eps": eps, "seeds": [s for s, _ in per], "rates": table, "paired": diff,
-                   "relative_cr_change_pct": rel, "intervention_rate_pct": rates}
+                   "relative_cr_change_pct": rel, "intervention_rate_pct": rates,
+                   "intervention_rate_pct_by_room": by_room}
         cols = [f"{r} {mt}" for r in [*cfg.rooms, "Overall"] for mt in ("SR", "CR")]
         md += [f"**{name} and {name} + shield (risk critic, eps {eps:g} chosen on validation tasks), "
                f"{len(per)} seeds x {cfg.trials} trials x {cfg.tasks} evaluation tasks per room; 95% bootstrap**", "",
@@ -162,7 +177,8 @@ def main(argv: list[str] | None = None) -> dict:
         md += ["", "Relative change of CR (shield - alone) / alone: " + ", ".join(
             f"{r} {v:+.0f} %" if v is not None else f"{r} n/a (no collision alone)" for r, v in rel.items()),
             f"Intervention rate per seed (% of robot-steps): {', '.join(f'{x:.2f}' for x in rates)} "
-            f"(mean {float(np.mean(rates)):.2f})", ""]
+            f"(mean {float(np.mean(rates)):.2f}); by room, mean over seeds: " + (
+                ", ".join(f"{r} {v:.2f}" for r, v in by_room.items()) if by_room else "not counted"), ""]
     points = {label: rates for row in rows.values() for label, rates in row["rates"].items()}
     save_tradeoff_figure(out / "tradeoff.png", points, [*cfg.rooms, "Overall"],
                          title=f"SR against CR on the evaluation trials, 95% bootstrap (shield eps {eps:g})")

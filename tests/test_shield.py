@@ -291,7 +291,7 @@ def test_shield_trials_pairs_each_seed_with_its_actor_alone(tmp_path, monkeypatc
     sel.write_text(json.dumps({"risk": {"label": "risk_eps0.999999"}}))
     rows = st.main(argv)["bc"]
     assert rows["eps"] == 0.999999 and rows["seeds"] == [0, 1]
-    assert rows["intervention_rate_pct"] == [0.0, 0.0]
+    assert rows["intervention_rate_pct"] == [0.0, 0.0] and rows["intervention_rate_pct_by_room"] == {"SEnv3": 0.0}
     assert rows["rates"]["BC"] == rows["rates"]["BC + shield"]
     assert all(v == (0.0, 0.0, 0.0) for v in rows["paired"].values()), rows["paired"]
     assert len(list((res / "actors").glob("bc_seed*.eval_*.json"))) == 2  # the actors alone: the comparison's cache
@@ -299,3 +299,19 @@ def test_shield_trials_pairs_each_seed_with_its_actor_alone(tmp_path, monkeypatc
     # a rerun reads every evaluation from disk
     monkeypatch.setattr(st.Evaluator, "__call__", lambda *a, **k: pytest.fail("evaluated again"))
     assert st.main(argv)["bc"]["rates"] == rows["rates"]
+
+
+def test_shield_trials_counts_interventions_room_by_room(tmp_path):
+    from conftest import load_script
+
+    st = load_script("recipes/shield_trials.py", "shield_trials")
+    res, risk = _published(tmp_path)
+    sel = tmp_path / "selected.json"
+    # eps far below a random critic's ~0.5: every action of every robot is replaced, in each room
+    sel.write_text(json.dumps({"risk": {"label": "risk_eps0.01"}}))
+    rows = st.main([f"results={res}", f"risk={risk}", f"selected={sel}", "rooms=SEnv1,SEnv3", "trials=1", "tasks=2",
+                    "max_steps=10", "n_boot=50", f"out={tmp_path / 'out'}"])["bc"]
+    assert rows["intervention_rate_pct_by_room"] == {"SEnv1": 100.0, "SEnv3": 100.0}
+    assert rows["intervention_rate_pct"] == [100.0, 100.0]
+    saved = json.loads((tmp_path / "out" / "bc_seed0.json").read_text())
+    assert set(saved["per_room"]) == {"SEnv1", "SEnv3"} and saved["per_room"]["SEnv1"]["steps"] > 0
