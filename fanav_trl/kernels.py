@@ -2,8 +2,10 @@
 
 numpy, ATen (torch's element-wise kernels) and MKL (torch's float32 matmul) pick their kernels by the
 CPU at run time.  On a CPU with AVX-512 some results round differently from a CPU with AVX2 only
-(numpy 2.4's float64 ``exp``, ``log1p`` and ``arctan`` differ in the last bit between its ``X86_V4``
-and ``X86_V3`` kernels; MKL's AVX-512 and AVX2 GEMMs sum in another order).  A collection feeds each
+(measured on an AMD EPYC with AVX-512: ATen's AVX-512 ``biased_softplus`` of the actor's scale, and
+numpy 2.4's float64 ``exp``, ``log1p`` and ``arctan`` between its ``X86_V4`` and ``X86_V3`` kernels;
+MKL gave the same GEMMs there, and is pinned in case another CPU makes it choose its AVX-512
+branch).  A collection feeds each
 step into the next, so one differing bit changes a trajectory from that step on and the dataset
 with it: the same command, seeds and library versions gave 180,016 / 20,070 rows on an AVX-512 machine
 and 180,019 / 20,009 on an AVX2 machine (``results/datasets/SEnv1_200k_rl/README.md``).
