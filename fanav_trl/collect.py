@@ -55,10 +55,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import os
 import shlex
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +67,7 @@ import torch
 
 from fanav_trl import kernels
 from fanav_trl.injection import REGIMES, NearMissConfig, make_collect_env, make_collect_policy
+from fanav_trl.launch import Launcher, RaySettings, make_launcher
 from fanav_trl.learn.data import OUTCOMES, DatasetError, DatasetWriter, EpisodeSplitter, check_dataset, library_versions
 from fanav_trl.noise_calibration import (
     CALIB_SEED_TAG,
@@ -85,8 +87,9 @@ from fanav_trl.noise_calibration import (
     with_noise_factor,
 )
 
-__all__ = ["CollectConfig", "adapt_p_arm", "build_collector", "check_config", "measure_policy", "resolve_policy",
-           "run", "run_calibration", "segment_seeds"]
+__all__ = ["AheadSegments", "CollectConfig", "SegmentBatch", "adapt_p_arm", "build_collector", "check_config",
+           "measure_policy", "resolve_policy", "run", "run_calibration", "segment_batches", "segment_seeds",
+           "simulate_segment", "store_segment"]
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DEMONSTRATOR = "results/demonstrator/demonstrator.pt"  # recipes/demonstrator.py default out
@@ -139,8 +142,12 @@ class CollectConfig:
     progress: bool = True
     durable: bool = True
     max_segments: int = 0  # stop after this many segments in this invocation (0 = no limit; tests)
+    launcher: str = "local"  # local | ray: segments simulated ahead as Ray tasks, stored in order (same rows)
+    ray: RaySettings = field(default_factory=RaySettings)
+    in_flight: int = 0  # launcher=ray: segments simulated at once (0: the Ray cluster's CPUs // workers)
 
-    RUNTIME = ("out", "progress", "durable", "max_segments", "demonstrator", "calibrate", "calib_frames",
+    RUNTIME = ("out", "progress", "durable", "max_segments", "launcher", "ray", "in_flight", "demonstrator",
+               "calibrate", "calib_frames",
                "calib_points", "calib_budget_s", "calib_tol", "calib_out", "calibration")
 
     def identity(self) -> dict:
@@ -163,6 +170,10 @@ def check_config(cfg: CollectConfig) -> None:
         errs.append(f"inject={cfg.inject!r}: use none or near_miss")
     if not 0.0 <= cfg.p_arm <= 1.0:
         errs.append(f"p_arm={cfg.p_arm} must be in [0, 1]")
+    if cfg.launcher not in ("local", "ray"):
+        errs.append(f"launcher={cfg.launcher!r}: use local or ray")
+    if cfg.in_flight < 0:
+        errs.append(f"in_flight={cfg.in_flight} must be >= 0 (0: as many segments as the Ray cluster has CPUs)")
     if cfg.segment < cfg.workers * cfg.num_envs * cfg.frames_per_batch:
         errs.append(f"segment={cfg.segment} frames is smaller than one collector batch "
                     f"({cfg.workers * cfg.num_envs * cfg.frames_per_batch}); raise segment")
@@ -330,6 +341,7 @@ def run(cfg: CollectConfig) -> dict:
         kernels.check_kernels((writer.stats or {}).get("kernels"), cfg.out)
         stats = load_stats(writer.stats)
         probe = cfg.probe or max(2 * cfg.segment, cfg.total // 10)
+        source = None if cfg.launcher == "local" else AheadSegments(cfg, open_launcher(cfg))
         bar = make_bar(cfg, writer.counts, targets)
         segments_run = 0
         try:
@@ -352,7 +364,13 @@ def run(cfg: CollectConfig) -> dict:
                         "policy=expert")
                 if cfg.max_segments and segments_run >= cfg.max_segments:
                     break
-                seg = run_segment(cfg, writer, state, stats, targets, bar)
+                if source is None:
+                    seg = run_segment(cfg, writer, state, stats, targets, bar)
+                else:
+                    t0 = time.time()
+                    piece = source.take(state["segment"], state["p_arm"])
+                    seg = store_segment(cfg, piece["batches"], writer, state, stats, targets, bar)
+                    stats["seconds"] += time.time() - t0
                 segments_run += 1
                 state = {"segment": state["segment"] + 1,
                          "p_arm": adapt_p_arm(state["p_arm"], targets["exp"] - writer.pending["exp"],
@@ -364,6 +382,8 @@ def run(cfg: CollectConfig) -> dict:
         finally:
             if bar is not None:
                 bar.close()
+            if source is not None:
+                source.close()
         meta = writer.meta
     if meta["complete"]:
         check_dataset(cfg.out)  # every episode whole, outcome and flags right, no duplicates
@@ -394,52 +414,157 @@ def example_rows(cfg: CollectConfig):
     return td
 
 
-def run_segment(cfg, writer, state, stats, targets, bar) -> dict:
-    """Collect one segment and stage its accepted episodes; return the rows it added per outcome."""
-    t0 = time.time()
-    collector = build_collector(cfg, state["segment"], state["p_arm"])
+@dataclass
+class SegmentBatch:
+    """What one collector batch of a segment gives: its env frames, the episodes that finished in it (in
+    :class:`~fanav_trl.learn.data.EpisodeSplitter`'s order) and how many episodes that started within the
+    segment's budget are still running after it."""
+
+    frames: int
+    episodes: list
+    running: int
+
+
+def segment_budget(cfg: CollectConfig) -> int:
+    """Collector batches of a segment whose new episodes belong to it."""
+    return max(1, cfg.segment // (cfg.workers * cfg.num_envs * cfg.frames_per_batch))
+
+
+def segment_batches(cfg: CollectConfig, segment: int, p_arm: float):
+    """The batches of segment ``segment`` (a generator), up to the one after which every episode that
+    started within the budget has finished.  A function of ``(cfg, segment, p_arm)`` only: the seeds
+    come from ``(cfg.seed, segment)``.  Close the generator to stop early (the collector shuts down)."""
+    collector = build_collector(cfg, segment, p_arm)
     splitter = EpisodeSplitter(keep_scan=cfg.keep_scan, extra_keys=("injected",))
-    frames_per_batch = cfg.workers * cfg.num_envs * cfg.frames_per_batch
-    budget = max(1, cfg.segment // frames_per_batch)  # batches whose new episodes belong here
-    added = {o: 0 for o in OUTCOMES}
+    budget = segment_budget(cfg)
     try:
         for b, batch in enumerate(collector):
-            stats["frames"] += batch.numel()
-            for ep in splitter.add(batch):
-                regime = REGIMES.get(ep.regime, str(ep.regime))
-                if ep.first_batch >= budget:
-                    stats["dropped"]["late"] += 1
-                    continue
-                o = ep.outcome
-                stats["by_regime"].setdefault(regime, _zeros())[o] += 1
-                stats["rows_by_regime"].setdefault(regime, _zeros())[o] += len(ep)
-                if o == "exp" and ep.regime not in NATURAL_REGIMES:
-                    stats["dropped"]["injected_success"] += 1
-                    continue
-                if o in ("exp", "col") and writer.pending[o] >= targets[o]:
-                    stats["dropped"]["surplus"] += 1
-                    stats["dropped"][f"surplus_{o}"] += 1
-                    continue
-                before = writer.pending[o]
-                if writer.add(ep):
-                    added[o] += len(ep)
-                    kind = stats["stored"]["natural" if ep.regime in NATURAL_REGIMES else "injected"]
-                    kind["episodes"][o] += 1
-                    kind["rows"][o] += len(ep)
-                if bar is not None and o != "timeout":
-                    bar.update(max(0, min(writer.pending[o], targets[o]) - min(before, targets[o])))
-            if bar is not None:
-                el = stats["seconds"] + time.time() - t0
-                p = writer.pending
-                bar.set_postfix_str(f"{stats['frames'] / max(el, 1e-9):.0f} tr/s exp={p['exp']} col={p['col']} "
-                                    f"timeout={p['timeout']} p_arm={state['p_arm']:.2f} seg={state['segment']}")
-            full = all(writer.pending[o] >= targets[o] for o in ("exp", "col"))
-            if b + 1 >= budget and (full or splitter.running_started_before(budget) == 0):
-                break
+            episodes = splitter.add(batch)
+            running = splitter.running_started_before(budget)
+            yield SegmentBatch(int(batch.numel()), episodes, running)
+            if b + 1 >= budget and running == 0:
+                return
     finally:
         collector.shutdown()
-    stats["seconds"] += time.time() - t0
+
+
+def simulate_segment(cfg: CollectConfig, segment: int, p_arm: float) -> dict:
+    """One segment simulated to its end, as a launcher piece (a Ray task of ``launcher=ray``): its batches
+    (episodes started after the budget keep only their ``first_batch``), the kernels it ran under and
+    its wall time.  :func:`store_segment` stores from it exactly what it stores from :func:`segment_batches`."""
+    torch.set_num_threads(1)
+    t0 = time.time()
+    budget = segment_budget(cfg)
+    batches = []
+    for rec in segment_batches(cfg, segment, p_arm):
+        for ep in rec.episodes:
+            if ep.first_batch >= budget:  # discarded by the segment rule: only its start is read
+                ep.data = ep.data[:0]
+        batches.append(rec)
+    return {"batches": batches, "kernels": kernels.in_force(), "seconds": time.time() - t0}
+
+
+def store_segment(cfg, batches, writer, state, stats, targets, bar) -> dict:
+    """Stage the accepted episodes of one segment's batches (from :func:`segment_batches` or
+    :func:`simulate_segment`) and return the rows it added per outcome.  It stops reading at the batch
+    where the sequential collection stops, so both give the same rows and the same stats."""
+    budget = segment_budget(cfg)
+    added = {o: 0 for o in OUTCOMES}
+    t0 = time.time()
+    for b, rec in enumerate(batches):
+        stats["frames"] += rec.frames
+        for ep in rec.episodes:
+            regime = REGIMES.get(ep.regime, str(ep.regime))
+            if ep.first_batch >= budget:
+                stats["dropped"]["late"] += 1
+                continue
+            o = ep.outcome
+            stats["by_regime"].setdefault(regime, _zeros())[o] += 1
+            stats["rows_by_regime"].setdefault(regime, _zeros())[o] += len(ep)
+            if o == "exp" and ep.regime not in NATURAL_REGIMES:
+                stats["dropped"]["injected_success"] += 1
+                continue
+            if o in ("exp", "col") and writer.pending[o] >= targets[o]:
+                stats["dropped"]["surplus"] += 1
+                stats["dropped"][f"surplus_{o}"] += 1
+                continue
+            before = writer.pending[o]
+            if writer.add(ep):
+                added[o] += len(ep)
+                kind = stats["stored"]["natural" if ep.regime in NATURAL_REGIMES else "injected"]
+                kind["episodes"][o] += 1
+                kind["rows"][o] += len(ep)
+            if bar is not None and o != "timeout":
+                bar.update(max(0, min(writer.pending[o], targets[o]) - min(before, targets[o])))
+        if bar is not None:
+            el = stats["seconds"] + time.time() - t0
+            p = writer.pending
+            bar.set_postfix_str(f"{stats['frames'] / max(el, 1e-9):.0f} tr/s exp={p['exp']} col={p['col']} "
+                                f"timeout={p['timeout']} p_arm={state['p_arm']:.2f} seg={state['segment']}")
+        full = all(writer.pending[o] >= targets[o] for o in ("exp", "col"))
+        if b + 1 >= budget and (full or rec.running == 0):
+            break
     return added
+
+
+def open_launcher(cfg: CollectConfig) -> Launcher:
+    """``cfg.launcher``'s launcher; a Ray worker gets this process's kernel pin (:data:`fanav_trl.kernels.PIN`)."""
+    env = {k: os.environ[k] for k in (*kernels.PIN, kernels.SWITCH) if k in os.environ}
+    try:
+        return make_launcher(cfg.launcher, **asdict(cfg.ray), env_vars=env)
+    except ValueError as e:
+        raise SystemExit(f"[collect] {e}") from None
+
+
+class AheadSegments:
+    """Segments simulated ahead as launcher pieces (:func:`simulate_segment`), handed out in order.
+
+    With ``inject=none`` a segment's content depends on ``(cfg, segment)`` only, so up to ``in_flight``
+    segments run at once and those past the end are cancelled.  With ``inject=near_miss`` the next
+    segment's ``p_arm`` is adapted from the last one, so one segment runs at a time (no speed-up, the same
+    rows).  A piece whose kernels differ from this process's is refused in one line."""
+
+    def __init__(self, cfg: CollectConfig, launcher: Launcher):
+        self.cfg, self.launcher = cfg, launcher
+        self.window = 1 if cfg.inject == "near_miss" else (cfg.in_flight or max(1, launcher.cpus() // cfg.workers))
+        self.flight: dict[int, tuple[float, object]] = {}
+        self.kernels = kernels.in_force()
+
+    def _submit(self, segment: int, p_arm: float) -> None:
+        handle = self.launcher.submit(simulate_segment, (self.cfg, segment, p_arm), num_cpus=self.cfg.workers,
+                                      name=f"collect segment {segment}")
+        self.flight[segment] = (p_arm, handle)
+
+    def take(self, segment: int, p_arm: float) -> dict:
+        for k in [k for k in self.flight if k < segment or self.flight[k][0] != p_arm]:
+            self.launcher.cancel(self.flight.pop(k)[1])
+        for k in range(segment, segment + self.window):
+            if k not in self.flight:
+                self._submit(k, p_arm)
+        piece = self.launcher.result(self.flight.pop(segment)[1])
+        if piece["kernels"] != self.kernels:
+            diff = kernels.differences(piece["kernels"], self.kernels)
+            raise SystemExit(f"[collect] segment {segment} was simulated under other numeric kernels than this "
+                             f"process's (differs in: {diff}); give the Ray nodes this machine's numpy and torch, "
+                             "or collect with launcher=local")
+        return piece
+
+    def close(self) -> None:
+        for _, handle in self.flight.values():
+            self.launcher.cancel(handle)
+        self.flight.clear()
+        self.launcher.close()
+
+
+def run_segment(cfg, writer, state, stats, targets, bar) -> dict:
+    """Collect one segment here and stage its accepted episodes; return the rows it added per outcome."""
+    t0 = time.time()
+    gen = segment_batches(cfg, state["segment"], state["p_arm"])
+    try:
+        return store_segment(cfg, gen, writer, state, stats, targets, bar)
+    finally:
+        gen.close()
+        stats["seconds"] += time.time() - t0
 
 
 def measure_policy(cfg: CollectConfig, frames: int, seeds=None) -> dict:

@@ -25,7 +25,7 @@ from __future__ import annotations
 import os
 import sys
 
-__all__ = ["PIN", "call_pinned", "check_kernels", "in_force", "pinned", "reexec_pinned"]
+__all__ = ["PIN", "call_pinned", "check_kernels", "differences", "in_force", "pinned", "reexec_pinned"]
 
 #: environment that holds numpy, ATen, MKL and oneDNN at their AVX2 kernels (X86_V4 is numpy >= 2.3's
 #: name for the AVX-512 group; the older names are listed too, and numpy ignores names it does not dispatch)
@@ -93,13 +93,17 @@ def in_force() -> dict:
             "mkl_instructions": os.environ.get("MKL_ENABLE_INSTRUCTIONS", "")}
 
 
+def differences(a: dict, b: dict) -> str:
+    """The entries where two :func:`in_force` reports differ, as ``key (a != b)``, comma-separated."""
+    return ", ".join(f"{k} ({a.get(k)!r} != {b.get(k)!r})" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k))
+
+
 def check_kernels(saved: dict | None, out: str) -> None:
     """Refuse to resume the collection at ``out`` if its committed rows came from other kernels than
     :func:`in_force` (``saved``: what its metadata recorded; None: nothing recorded, nothing compared):
     the new rows would continue other trajectories than the committed ones."""
     now = in_force()
     if saved is not None and saved != now:
-        diff = ", ".join(f"{k} ({saved.get(k)!r} != {now.get(k)!r})" for k in sorted(set(saved) | set(now))
-                         if saved.get(k) != now.get(k))
+        diff = differences(saved, now)
         raise SystemExit(f"[collect] {out} was begun under other numeric kernels (differs in: {diff}); resume it "
                          "with recipes/collect.py, which pins them (or in the same environment as it began)")

@@ -17,7 +17,7 @@ checkpoint atomically, exactly as :func:`~fanav_trl.learn.training.train` does i
   result per piece, so a retried piece's result is counted once.  Workers run in the driver's working
   directory: on a cluster every node mounts the project (``data/``, ``runs/``) at the same path.
 
-What runs as pieces (:func:`train_runs`, :func:`evaluate_all`):
+What runs as pieces (:func:`train_runs`, :func:`evaluate_all`, ``recipes/collect.py launcher=ray``):
 
 * training: one piece per training stack (the IQL runs side by side, the BC runs, each method
   without a fused phase: the stacks :func:`~fanav_trl.learn.training.train_stack` forms, trained
@@ -27,6 +27,8 @@ What runs as pieces (:func:`train_runs`, :func:`evaluate_all`):
 * evaluation: one piece per policy x room (each room is its own batched rollout with the evaluator's
   fixed tasks and seed), merged into one :class:`~fanav_trl.evaluate.EvalResult` per policy with
   :func:`merge_rooms` -- the same numbers as one :class:`~fanav_trl.evaluate.Evaluator` call.
+* collection: one piece per segment (:func:`fanav_trl.collect.simulate_segment`, submitted ahead with
+  :meth:`Launcher.submit` by :class:`fanav_trl.collect.AheadSegments`), stored in order by the driver.
 
 Example::
 
@@ -99,6 +101,22 @@ class Launcher:
         """``[fn(*args) for args in pieces]``, in the order of ``pieces``."""
         raise NotImplementedError
 
+    def submit(self, fn: Callable, args: tuple, *, num_cpus: float = 1, name: str | None = None):
+        """Start ``fn(*args)`` (where the launcher runs pieces); returns a handle for :meth:`result`."""
+        raise NotImplementedError
+
+    def result(self, handle):
+        """The submitted piece's result (waits for it); its exception if it raised."""
+        raise NotImplementedError
+
+    def cancel(self, handle) -> None:
+        """Give up a submitted piece whose result is no longer wanted."""
+        raise NotImplementedError
+
+    def cpus(self) -> int:
+        """CPUs the launcher runs pieces on (1 here: one piece at a time)."""
+        return 1
+
     def close(self) -> None:
         """Release what the launcher started."""
 
@@ -110,10 +128,20 @@ class Launcher:
 
 
 class LocalLauncher(Launcher):
-    """Every piece in this process, one after another."""
+    """Every piece in this process, one after another (a submitted piece runs when its result is asked for)."""
 
     def map(self, fn, pieces, *, num_cpus=1, names=None) -> list:
         return [fn(*args) for args in pieces]
+
+    def submit(self, fn, args, *, num_cpus=1, name=None):
+        return (fn, tuple(args))
+
+    def result(self, handle):
+        fn, args = handle
+        return fn(*args)
+
+    def cancel(self, handle) -> None:
+        pass
 
 
 def check_ray_address(address: str, timeout: float = 5.0) -> None:
@@ -135,7 +163,8 @@ def check_ray_address(address: str, timeout: float = 5.0) -> None:
 
 
 def _run_piece(cwd: str, flush_denormal: bool, num_cpus: float, fn, args):
-    """A piece inside a Ray worker: the driver's working directory, its float mode and thread count."""
+    """A piece inside a Ray worker: the driver's working directory, its float mode and thread count (its
+    environment variables come with the task's ``runtime_env``)."""
     if Path(cwd).is_dir():
         os.chdir(cwd)
     if flush_denormal:
@@ -158,6 +187,9 @@ class RayLauncher(Launcher):
         max_retries: how often a piece whose worker died is run again.
         flush_denormal: the workers flush denormal floats to zero, as a driver that called
             ``torch.set_flush_denormal(True)`` does (the same numbers need the same float mode).
+        env_vars: environment variables of the workers that run the pieces (Ray's ``runtime_env``), set
+            before the worker imports anything: e.g. :data:`fanav_trl.kernels.PIN`, so that a worker
+            computes with the driver's numeric kernels.
         init_kwargs: more keyword arguments of ``ray.init`` (e.g. ``log_to_driver=False``).
     """
 
@@ -165,7 +197,7 @@ class RayLauncher(Launcher):
     in_process = False
 
     def __init__(self, address: str = "", num_cpus: int = 0, max_retries: int = 3, flush_denormal: bool = False,
-                 **init_kwargs):
+                 env_vars: dict | None = None, **init_kwargs):
         try:
             import ray
         except ImportError:
@@ -173,6 +205,7 @@ class RayLauncher(Launcher):
         if max_retries < 0:
             raise ValueError(f"ray.max_retries={max_retries} must be >= 0")
         self.ray, self.max_retries, self.flush_denormal = ray, int(max_retries), bool(flush_denormal)
+        self.env_vars = {str(k): str(v) for k, v in (env_vars or {}).items()}
         self.started = False
         check_ray_address(address)
         if ray.is_initialized():
@@ -188,27 +221,45 @@ class RayLauncher(Launcher):
         self.started = True
 
     def map(self, fn, pieces, *, num_cpus=1, names=None) -> list:
-        ray = self.ray
         names = list(names) if names is not None else [f"{getattr(fn, '__name__', 'piece')} {i}"
                                                        for i in range(len(pieces))]
-        task = ray.remote(_run_piece)
-        cwd = os.getcwd()
-        refs = [task.options(num_cpus=num_cpus, max_retries=self.max_retries, retry_exceptions=False, name=n)
-                .remote(cwd, self.flush_denormal, num_cpus, fn, tuple(args)) for n, args in zip(names, pieces)]
-        out = []
-        for name, ref in zip(names, refs):
-            try:
-                out.append(ray.get(ref))
-            except ray.exceptions.RayTaskError as e:  # the piece raised: its own exception, one line
-                for r in refs:
-                    ray.cancel(r)
-                raise e.cause from None
-            except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError) as e:
-                for r in refs:
-                    ray.cancel(r)
-                raise LaunchError(f"piece {name!r} lost its Ray worker {self.max_retries + 1} times "
-                                   f"({type(e).__name__}); raise ray.max_retries or check the nodes' memory") from None
-        return out
+        handles = [self.submit(fn, args, num_cpus=num_cpus, name=n) for n, args in zip(names, pieces)]
+        try:
+            return [self.result(h) for h in handles]
+        except BaseException:
+            for h in handles:
+                self.cancel(h)
+            raise
+
+    def submit(self, fn, args, *, num_cpus=1, name=None):
+        options = dict(num_cpus=num_cpus, max_retries=self.max_retries, retry_exceptions=False,
+                       name=name or getattr(fn, "__name__", "piece"))
+        if self.env_vars:
+            options["runtime_env"] = {"env_vars": self.env_vars}
+        ref = self.ray.remote(_run_piece).options(**options).remote(os.getcwd(), self.flush_denormal, num_cpus, fn,
+                                                                    tuple(args))
+        return ref, options["name"]
+
+    def result(self, handle):
+        ray, (ref, name) = self.ray, handle
+        try:
+            return ray.get(ref)
+        except ray.exceptions.RayTaskError as e:  # the piece raised: its own exception, one line
+            raise e.cause from None
+        except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError) as e:
+            raise LaunchError(f"piece {name!r} lost its Ray worker {self.max_retries + 1} times "
+                              f"({type(e).__name__}); raise ray.max_retries or check the nodes' memory") from None
+
+    def cancel(self, handle) -> None:
+        self.ray.cancel(handle[0])
+
+    def cpus(self) -> int:
+        return max(1, int(self.ray.cluster_resources().get("CPU", 1)))
+
+    @property
+    def address(self) -> str:
+        """``host:port`` of the Ray cluster this launcher uses (another process joins it with this address)."""
+        return self.ray.get_runtime_context().gcs_address
 
     def close(self) -> None:
         if self.started:
@@ -217,12 +268,12 @@ class RayLauncher(Launcher):
 
 
 def make_launcher(name: str, *, address: str = "", num_cpus: int = 0, max_retries: int = 3,
-                  flush_denormal: bool = False, **init_kwargs) -> Launcher:
+                  flush_denormal: bool = False, env_vars: dict | None = None, **init_kwargs) -> Launcher:
     """``local`` -> :class:`LocalLauncher`; ``ray`` -> :class:`RayLauncher` with these settings."""
     if name == "local":
         return LocalLauncher()
     if name == "ray":
-        return RayLauncher(address, num_cpus, max_retries, flush_denormal, **init_kwargs)
+        return RayLauncher(address, num_cpus, max_retries, flush_denormal, env_vars, **init_kwargs)
     raise ValueError(f"launcher={name!r}: use local or ray")
 
 

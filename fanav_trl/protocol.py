@@ -201,17 +201,21 @@ def data_path(cfg: dict) -> str:
     return cfg["dataset"] or cfg["data_dir"] or f"data/compare_{Path(cfg['name']).name}_{tag}"
 
 
-def stage_data(cfg: dict) -> tuple[str, dict]:
-    """The dataset folder (reused or collected) and its metadata."""
+def stage_data(cfg: dict, launcher=None) -> tuple[str, dict]:
+    """The dataset folder (reused or collected) and its metadata.  With a Ray ``launcher`` the collection's
+    segments run as tasks on its cluster (:class:`fanav_trl.collect.AheadSegments`)."""
     path = data_path(cfg)
     if not cfg["dataset"]:
         from fanav_trl.collect import CollectConfig, run
         from fanav_trl.kernels import call_pinned
+        from fanav_trl.launch import RaySettings
 
         c = cfg["collect"]
         demonstrator = next((p for p in cfg["demonstrator"] if Path(p).is_file()), cfg["demonstrator"][0])
+        on_ray = {} if launcher is None or launcher.name != "ray" else {
+            "launcher": "ray", "ray": RaySettings(address=launcher.address, max_retries=launcher.max_retries)}
         # in a process under the AVX2 kernel pin, as recipes/collect.py: the same rows on any x86-64 CPU
-        call_pinned(run, CollectConfig(out=path, robot=cfg["robot"], demonstrator=demonstrator,
+        call_pinned(run, CollectConfig(out=path, robot=cfg["robot"], demonstrator=demonstrator, **on_ray,
                                        **{**c, "noise_std": tuple(c["noise_std"])}))  # the section: its fields
     if not (Path(path) / "metadata.json").is_file():
         raise SystemExit(f"dataset={path}: no metadata.json there, so not a dataset folder of recipes/collect.py; "

@@ -7,6 +7,7 @@ Usage::
     python recipes/collect.py policy=results/rl_policy/rl_policy.pt noise_scale=1   # an RL policy, as sampled
     python recipes/collect.py inject=near_miss noise=none      # the old way: clean mean + injected branches
     python recipes/collect.py calibrate=1                      # choose the noise level (no collection)
+    python recipes/collect.py launcher=ray ray.address=HEAD_IP:6379   # segments as Ray tasks (the same rows)
 
 Every setting is a field of :class:`fanav_trl.collect.CollectConfig` (the library's collection: this
 script reads the command line and calls :func:`fanav_trl.collect.run`); override any with ``key=value``
@@ -57,6 +58,20 @@ AVX2 kernels; a CPU's own AVX-512 kernels round some results differently, and on
 changes a trajectory from that step on).  ``metadata.json`` records the kernels in force
 (``stats.kernels``); a resume under other kernels is refused.  ``FANAV_PIN_KERNELS=0`` collects
 with the CPU's own kernels.
+
+On Ray (``launcher=ray``)
+------------------------
+With the ``distributed`` extra, ``launcher=ray`` simulates the segments as Ray tasks
+(:class:`fanav_trl.collect.AheadSegments`; a local Ray, or ``ray.address=HOST:PORT`` to join a
+cluster) and this process stores them in order, so the dataset, its counts and its statistics are
+those of ``launcher=local``, row for row.  With ``inject=none`` a segment's rows depend on its seeds
+only, so ``in_flight`` segments (default: the cluster's CPUs // ``workers``) run at once and the
+ones past the end are cancelled; with ``inject=near_miss`` the next segment's ``p_arm`` depends on the
+last one's rows, so one segment runs at a time.  The workers get this process's kernel pin as Ray
+environment variables, and a segment simulated under other kernels is refused in one line.  A
+segment whose worker dies is run again (``ray.max_retries``); only this process writes the folder.
+``launcher``, ``ray.*`` and ``in_flight`` are not part of the dataset's identity: a run begun on Ray
+resumes locally and the other way round.
 
 Calibration (``calibrate=1``)
 -----------------------------

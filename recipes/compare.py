@@ -109,7 +109,7 @@ def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
     Evaluator(**eval_kwargs(cfg))  # unknown rooms / too few tasks: refuse before any work
     folder = _prepare(cfg, argv)
     timings: dict = {}
-    dataset, meta = _timed(timings, "data_s", stage_data, cfg)
+    dataset, meta = _timed(timings, "data_s", stage_data, cfg, launcher)
     from fanav_trl.learn.data import load_dataset
 
     fp = fingerprint(cfg, dataset)
@@ -193,7 +193,7 @@ def run_train(cfg: dict, argv: list[str], launcher=None) -> dict:
     """Stages 1-2 only (data, training), timed: ``train_timing.json`` in ``results/<name>/``."""
     folder = _prepare(cfg, argv, prefix="train_")
     t0 = time.time()
-    dataset, _meta = stage_data(cfg)
+    dataset, _meta = stage_data(cfg, launcher)
     data_s = round(time.time() - t0, 1)
     from fanav_trl.learn.data import load_dataset
 
@@ -229,7 +229,7 @@ def run_sweep(cfg: dict, argv: list[str], launcher=None) -> dict:
     kwargs = validation_kwargs(cfg, sw["rooms"], sw["tasks"])
     Evaluator(**kwargs)  # refuse bad rooms / task counts before any work
     folder = _prepare(cfg, argv, prefix="sweep_")
-    dataset, meta = stage_data(cfg)
+    dataset, meta = stage_data(cfg, launcher)
     from fanav_trl.learn.data import load_dataset
 
     data = load_dataset(dataset)

@@ -236,3 +236,104 @@ def test_unreachable_or_malformed_ray_address_is_one_line(local_ray, dataset, tm
     with pytest.raises(SystemExit, match="launcher='slurm': use local or ray"):
         compare.main(_micro(tmp_path, dataset, "bad", "launcher=slurm"))
     check_ray_address("")  # empty: a local Ray
+
+
+# ---------------------------------------------------------------------------------------- collection
+import fanav_trl.collect as collect_lib  # noqa: E402
+from fanav_trl.learn.data import OUTCOMES, load_dataset  # noqa: E402
+
+DEMO = Path(__file__).resolve().parents[1] / "results" / "demonstrator" / "demonstrator.pt"
+# the committed demonstrator at its default noise, no injection: segments of 600 frames, 900 rows
+NATURAL = ["policy=demonstrator", f"demonstrator={DEMO}", "total=900", "num_envs=4", "frames_per_batch=25",
+           "segment=600", "seed=5", "progress=false"]
+# the clean PlannerExpert with near-miss injection (p_arm adapted segment by segment)
+NEAR_MISS = ["policy=expert", "inject=near_miss", "noise=none", "total=800", "num_envs=4", "frames_per_batch=25",
+             "segment=300", "seed=3", "progress=false"]
+
+
+def _parse(out, settings, *extra):
+    from fanav_trl.config import parse_config
+
+    return parse_config(collect_lib.CollectConfig, [f"out={out}", *settings, *extra])
+
+
+def same_collection(a, b) -> None:
+    """Two dataset folders hold the same rows, in the same order, and the same counts and stats."""
+    da, db = load_dataset(a), load_dataset(b)
+    assert da.counts == db.counts
+    for o in OUTCOMES:
+        ta, tb = da.data[o], db.data[o]
+        assert set(ta.keys(True, True)) == set(tb.keys(True, True))
+        for k in ta.keys(True, True):
+            assert torch.equal(ta[k], tb[k]), (o, k)
+    ma, mb = (json.loads((Path(p) / "metadata.json").read_text()) for p in (a, b))
+    for m in (ma, mb):
+        m["stats"].pop("seconds")
+    assert ma["stats"] == mb["stats"] and ma["config"] == mb["config"] and ma["state"] == mb["state"]
+
+
+def test_collection_on_ray_gives_local_rows_and_a_killed_segment_is_retried(local_ray, tmp_path, monkeypatch):
+    collect_lib.run(_parse(tmp_path / "local", NATURAL))
+    attempts = tmp_path / "attempts"
+    attempts.mkdir()
+
+    def dies_once(cfg, segment, p_arm):
+        # every attempt leaves a file; the first attempt of segment 1 kills its own worker process
+        n = len(list(attempts.glob(f"{segment}.*")))
+        (attempts / f"{segment}.{n}").touch()
+        if segment == 1 and n == 0:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return collect_lib.simulate_segment(cfg, segment, p_arm)
+
+    class Dying(RayLauncher):
+        def submit(self, fn, args, **kw):
+            return super().submit(dies_once, args, **kw)
+
+    monkeypatch.setattr(collect_lib, "open_launcher", lambda cfg: Dying(max_retries=1))
+    meta = collect_lib.run(_parse(tmp_path / "ray", NATURAL, "launcher=ray", "in_flight=2"))
+    assert meta["complete"]
+    same_collection(tmp_path / "ray", tmp_path / "local")
+    segments = meta["state"]["segment"]
+    assert segments >= 2  # segments 0 and 1 (killed once), two at a time: the one past the end is cancelled
+    tries = sorted(p.name for p in attempts.iterdir())
+    # segment 1 ran twice (killed, retried), every stored segment once; at most one segment simulated past the end
+    assert "1.0" in tries and "1.1" in tries
+    assert {f"{k}.0" for k in range(segments)} <= set(tries)
+    assert len(tries) - 1 - segments in (0, 1), tries
+
+
+def test_segment_from_other_kernels_or_bad_launcher_is_refused_in_one_line(tmp_path):
+    cfg = _parse(tmp_path / "ds", NEAR_MISS, "total=100")
+    src = collect_lib.AheadSegments(cfg, LocalLauncher())
+    src.kernels = {**src.kernels, "aten": "avx512"}  # as if this driver computed with AVX-512 kernels
+    with pytest.raises(SystemExit, match=r"^\[collect\] segment 0 was simulated under other numeric kernels than "
+                                         r"this process's \(differs in: aten \('.*' != 'avx512'\)\)") as e:
+        src.take(0, cfg.p_arm)
+    assert "\n" not in str(e.value)
+    with pytest.raises(SystemExit, match="launcher='slurm': use local or ray"):
+        collect_lib.run(_parse(tmp_path / "bad", NEAR_MISS, "launcher=slurm"))
+    with pytest.raises(SystemExit, match="in_flight=-1 must be >= 0"):
+        collect_lib.run(_parse(tmp_path / "bad", NEAR_MISS, "in_flight=-1"))
+    assert not (tmp_path / "bad").exists()
+
+
+def test_comparison_collects_on_the_drivers_ray_under_the_kernel_pin(local_ray, tmp_path, monkeypatch):
+    """compare.py's collection stage with launcher=ray: a pinned child process joins the driver's Ray, whose
+    workers compute under fanav_trl.kernels.PIN (this process is not pinned): the rows of a local collection.
+    With near-miss injection one segment runs at a time."""
+    from fanav_trl import protocol
+    from fanav_trl.kernels import PIN, SWITCH
+
+    for k in (*PIN, SWITCH):
+        monkeypatch.delenv(k, raising=False)
+    settings = ["collect.policy=expert", "collect.noise=none", "collect.inject=near_miss", "collect.total=300",
+                "collect.num_envs=2", "collect.segment=200", "collect.seed=3", "collect.progress=false"]
+    _, local = protocol.stage_data(compare.load_config([f"data_dir={tmp_path / 'local'}", *settings]))
+    launcher = RayLauncher()
+    src = collect_lib.AheadSegments(_parse(tmp_path / "x", NEAR_MISS, "launcher=ray", "in_flight=4"), launcher)
+    assert src.window == 1  # near-miss injection: the next segment's p_arm depends on this one's rows
+    src.flight.clear()  # nothing submitted; the launcher stays open for the stage below
+    _, on_ray = protocol.stage_data(compare.load_config([f"data_dir={tmp_path / 'ray'}", *settings]), launcher)
+    assert on_ray["complete"] and on_ray["stats"]["kernels"]["mkl_cbwr"] == "AVX2"
+    same_collection(tmp_path / "ray", tmp_path / "local")
+    assert ray.is_initialized()  # the child left the driver's Ray running
