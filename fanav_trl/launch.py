@@ -27,8 +27,8 @@ What runs as pieces (:func:`train_runs`, :func:`evaluate_all`, ``recipes/collect
 * evaluation: one piece per policy x room (each room is its own batched rollout with the evaluator's
   fixed tasks and seed), merged into one :class:`~fanav_trl.evaluate.EvalResult` per policy with
   :func:`merge_rooms` -- the same numbers as one :class:`~fanav_trl.evaluate.Evaluator` call.
-* collection: one piece per segment (:func:`fanav_trl.collect.simulate_segment`, submitted ahead with
-  :meth:`Launcher.submit` by :class:`fanav_trl.collect.AheadSegments`), stored in order by the driver.
+* collection: one piece per segment (:func:`fanav_trl.segments.simulate_segment`, submitted ahead with
+  :meth:`Launcher.submit` by :class:`fanav_trl.segments.AheadSegments`), stored in order by the driver.
 
 Example::
 

@@ -203,7 +203,7 @@ def data_path(cfg: dict) -> str:
 
 def stage_data(cfg: dict, launcher=None) -> tuple[str, dict]:
     """The dataset folder (reused or collected) and its metadata.  With a Ray ``launcher`` the collection's
-    segments run as tasks on its cluster (:class:`fanav_trl.collect.AheadSegments`)."""
+    segments run as tasks on its cluster (:class:`fanav_trl.segments.AheadSegments`)."""
     path = data_path(cfg)
     if not cfg["dataset"]:
         from fanav_trl.collect import CollectConfig, run

@@ -62,7 +62,7 @@ with the CPU's own kernels.
 On Ray (``launcher=ray``)
 ------------------------
 With the ``distributed`` extra, ``launcher=ray`` simulates the segments as Ray tasks
-(:class:`fanav_trl.collect.AheadSegments`; a local Ray, or ``ray.address=HOST:PORT`` to join a
+(:class:`fanav_trl.segments.AheadSegments`; a local Ray, or ``ray.address=HOST:PORT`` to join a
 cluster) and this process stores them in order, so the dataset, its counts and its statistics are
 those of ``launcher=local``, row for row.  With ``inject=none`` a segment's rows depend on its seeds
 only, so ``in_flight`` segments (default: the cluster's CPUs // ``workers``) run at once and the

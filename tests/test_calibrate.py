@@ -16,7 +16,7 @@ from conftest import load_script
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
-import fanav_trl.collect as collect_lib
+import fanav_trl.segments as segments_lib
 from fanav_trl.demonstrator import NoiseConfig, NoisyPolicy
 from fanav_trl.learn.models import make_actor
 
@@ -130,7 +130,7 @@ def test_calibration_uses_random_tasks_only_and_writes_its_result(tmp_path, monk
 
     monkeypatch.setattr(Scenario, "tasks", no_fixed_tasks)
     resolved, made = [], []
-    real_resolve, real_make = env_mod._resolve_tasks, collect_lib.make_collect_env
+    real_resolve, real_make = env_mod._resolve_tasks, segments_lib.make_collect_env
 
     def spy_resolve(scenario, tasks):
         resolved.append(tasks)
@@ -144,7 +144,7 @@ def test_calibration_uses_random_tasks_only_and_writes_its_result(tmp_path, monk
         return env
 
     monkeypatch.setattr(env_mod, "_resolve_tasks", spy_resolve)
-    monkeypatch.setattr(collect_lib, "make_collect_env", spy_make)  # what build_collector calls
+    monkeypatch.setattr(segments_lib, "make_collect_env", spy_make)  # what build_collector calls
     out = tmp_path / "calib.json"
     cfg = collect.parse_cli([f"out={tmp_path / 'never'}", "calibrate=1", f"demonstrator={DEMO}", "policy=demonstrator",
                              "num_envs=4", "frames_per_batch=25", "calib_frames=400", "calib_points=2",
