@@ -5,7 +5,8 @@ A *segment* is ``cfg.segment`` env frames of fresh collectors seeded from ``(cfg
 (:func:`segment_batches`).  :func:`store_segment` stages the accepted ones into the dataset writer and
 counts every episode in the collection's statistics; it reads batches from :func:`segment_batches`
 (here, stopping as soon as both sides are full) or from :func:`simulate_segment` (a whole segment,
-computed elsewhere: a Ray task of ``launcher=ray``) and stores the same rows from both.
+computed elsewhere: a Ray task of ``launcher=ray``) and stores the same rows from both.  ``cfg`` is
+always a :class:`fanav_trl.collect.CollectConfig` (not imported here: that module imports this one).
 :class:`AheadSegments` keeps segments simulating ahead on a launcher and hands them out in order.
 :mod:`fanav_trl.collect` runs the loop over segments, commits after each and explains resume.
 """
@@ -16,7 +17,6 @@ import functools
 import os
 import time
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -26,9 +26,6 @@ from fanav_trl.injection import REGIMES, NearMissConfig, make_collect_env, make_
 from fanav_trl.launch import Launcher, make_launcher
 from fanav_trl.learn.data import OUTCOMES, EpisodeSplitter
 from fanav_trl.noise_calibration import noise_config
-
-if TYPE_CHECKING:
-    from fanav_trl.collect import CollectConfig
 
 __all__ = ["AheadSegments", "NATURAL_REGIMES", "SegmentBatch", "adapt_p_arm", "build_collector", "open_launcher",
            "run_segment", "segment_batches", "segment_budget", "segment_seeds", "simulate_segment", "store_segment"]
@@ -46,7 +43,7 @@ def segment_seeds(seed: int, segment: int, workers: int) -> list[tuple[int, int]
     return [tuple(int(x) for x in s.generate_state(2) % (2**31 - 1)) for s in ss.spawn(workers)]
 
 
-def build_collector(cfg: CollectConfig, segment: int, p_arm: float, *, seeds=None):
+def build_collector(cfg, segment: int, p_arm: float, *, seeds=None):
     """The segment's collector (``seeds``: (env, policy) seed per worker; default the segment's)."""
     from torchrl.collectors import Collector, MultiSyncCollector
 
@@ -90,12 +87,12 @@ class SegmentBatch:
     running: int
 
 
-def segment_budget(cfg: CollectConfig) -> int:
+def segment_budget(cfg) -> int:
     """Collector batches of a segment whose new episodes belong to it."""
     return max(1, cfg.segment // (cfg.workers * cfg.num_envs * cfg.frames_per_batch))
 
 
-def segment_batches(cfg: CollectConfig, segment: int, p_arm: float):
+def segment_batches(cfg, segment: int, p_arm: float):
     """The batches of segment ``segment`` (a generator), up to the one after which every episode that
     started within the budget has finished.  A function of ``(cfg, segment, p_arm)`` only: the seeds
     come from ``(cfg.seed, segment)``.  Close the generator to stop early (the collector shuts down)."""
@@ -113,7 +110,7 @@ def segment_batches(cfg: CollectConfig, segment: int, p_arm: float):
         collector.shutdown()
 
 
-def simulate_segment(cfg: CollectConfig, segment: int, p_arm: float) -> dict:
+def simulate_segment(cfg, segment: int, p_arm: float) -> dict:
     """One segment simulated to its end, as a launcher piece (a Ray task of ``launcher=ray``): its batches
     (episodes started after the budget keep only their ``first_batch``), the kernels it ran under and
     its wall time.  :func:`store_segment` stores from it exactly what it stores from :func:`segment_batches`."""
@@ -172,7 +169,7 @@ def store_segment(cfg, batches, writer, state, stats, targets, bar) -> dict:
     return added
 
 
-def open_launcher(cfg: CollectConfig) -> Launcher:
+def open_launcher(cfg) -> Launcher:
     """``cfg.launcher``'s launcher; a Ray worker gets this process's kernel pin (:data:`fanav_trl.kernels.PIN`)."""
     env = {k: os.environ[k] for k in (*kernels.PIN, kernels.SWITCH) if k in os.environ}
     try:
@@ -189,7 +186,7 @@ class AheadSegments:
     segment's ``p_arm`` is adapted from the last one, so one segment runs at a time (no speed-up, the same
     rows).  A piece whose kernels differ from this process's is refused in one line."""
 
-    def __init__(self, cfg: CollectConfig, launcher: Launcher):
+    def __init__(self, cfg, launcher: Launcher):
         self.cfg, self.launcher = cfg, launcher
         self.window = 1 if cfg.inject == "near_miss" else (cfg.in_flight or max(1, launcher.cpus() // cfg.workers))
         self.flight: dict[int, tuple[float, object]] = {}
