@@ -306,10 +306,17 @@ def run(cfg: CollectConfig) -> dict:
         kernels.check_kernels((writer.stats or {}).get("kernels"), cfg.out)
         stats = load_stats(writer.stats)
         probe = cfg.probe or max(2 * cfg.segment, cfg.total // 10)
-        source = None if cfg.launcher == "local" else AheadSegments(cfg, open_launcher(cfg))
-        bar = make_bar(cfg, writer.counts, targets)
+        source = bar = None
         segments_run = 0
         try:
+            if cfg.launcher != "local":
+                launcher = open_launcher(cfg)
+                try:
+                    source = AheadSegments(cfg, launcher)
+                except BaseException:
+                    launcher.close()
+                    raise
+            bar = make_bar(cfg, writer.counts, targets)
             while True:
                 counts = writer.counts
                 need = {o: targets[o] - counts[o] for o in ("exp", "col")}

@@ -117,6 +117,10 @@ class Launcher:
         """CPUs the launcher runs pieces on (1 here: one piece at a time)."""
         return 1
 
+    def largest_node_cpus(self) -> int:
+        """The most CPUs one piece can reserve (the largest node's; here any number: pieces run in this process)."""
+        return 1 << 30
+
     def close(self) -> None:
         """Release what the launcher started."""
 
@@ -167,10 +171,10 @@ def _run_piece(cwd: str, flush_denormal: bool, num_cpus: float, fn, args):
     environment variables come with the task's ``runtime_env``)."""
     if Path(cwd).is_dir():
         os.chdir(cwd)
+    torch.set_flush_denormal(bool(flush_denormal))  # both ways: a reused worker may have run another piece
     if flush_denormal:
         from fanav_trl.learn.fused import retain_freed_memory
 
-        torch.set_flush_denormal(True)
         retain_freed_memory()
     torch.set_num_threads(max(1, int(num_cpus)))
     return fn(*args)
@@ -255,6 +259,9 @@ class RayLauncher(Launcher):
 
     def cpus(self) -> int:
         return max(1, int(self.ray.cluster_resources().get("CPU", 1)))
+
+    def largest_node_cpus(self) -> int:
+        return max([int(n.get("Resources", {}).get("CPU", 0)) for n in self.ray.nodes() if n.get("Alive")] or [0])
 
     @property
     def address(self) -> str:

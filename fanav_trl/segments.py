@@ -24,11 +24,12 @@ import torch
 from fanav_trl import kernels
 from fanav_trl.injection import REGIMES, NearMissConfig, make_collect_env, make_collect_policy
 from fanav_trl.launch import Launcher, make_launcher
-from fanav_trl.learn.data import OUTCOMES, EpisodeSplitter
-from fanav_trl.noise_calibration import noise_config
+from fanav_trl.learn.data import OUTCOMES, EpisodeSplitter, library_versions
+from fanav_trl.noise_calibration import noise_config, policy_digest
 
-__all__ = ["AheadSegments", "NATURAL_REGIMES", "SegmentBatch", "adapt_p_arm", "build_collector", "open_launcher",
-           "run_segment", "segment_batches", "segment_budget", "segment_seeds", "simulate_segment", "store_segment"]
+__all__ = ["AheadSegments", "NATURAL_REGIMES", "SegmentBatch", "adapt_p_arm", "build_collector", "denormals_flushed",
+           "open_launcher", "run_segment", "segment_batches", "segment_budget", "segment_environment", "segment_seeds",
+           "simulate_segment", "store_segment"]
 
 NATURAL_REGIMES = (0, 1)  # clean, armed but never triggered: the data policy's own actions
 
@@ -110,10 +111,30 @@ def segment_batches(cfg, segment: int, p_arm: float):
         collector.shutdown()
 
 
+def denormals_flushed() -> bool:
+    """Whether this thread's float32 arithmetic flushes denormals to zero (``torch.set_flush_denormal``)."""
+    return float((torch.tensor([1e-39], dtype=torch.float32) * 1.0).item()) == 0.0
+
+
+def segment_environment(cfg) -> dict:
+    """What a segment's rows depend on besides ``(cfg, segment, p_arm)``: the numeric kernels, the float
+    mode, the library versions and the data policy's file."""
+    return {"kernels": kernels.in_force(), "flush_denormal": denormals_flushed(), "versions": library_versions(),
+            "policy_sha256": policy_digest(cfg.policy)}
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
 def simulate_segment(cfg, segment: int, p_arm: float) -> dict:
     """One segment simulated to its end, as a launcher piece (a Ray task of ``launcher=ray``): its batches
-    (episodes started after the budget keep only their ``first_batch``), the kernels it ran under and
-    its wall time.  :func:`store_segment` stores from it exactly what it stores from :func:`segment_batches`."""
+    (episodes started after the budget keep only their ``first_batch``), the :func:`segment_environment` it
+    ran in and its wall time.  :func:`store_segment` stores from it exactly what it stores from
+    :func:`segment_batches`."""
     torch.set_num_threads(1)
     t0 = time.time()
     budget = segment_budget(cfg)
@@ -123,7 +144,7 @@ def simulate_segment(cfg, segment: int, p_arm: float) -> dict:
             if ep.first_batch >= budget:  # discarded by the segment rule: only its start is read
                 ep.data = ep.data[:0]
         batches.append(rec)
-    return {"batches": batches, "kernels": kernels.in_force(), "seconds": time.time() - t0}
+    return {"batches": batches, "environment": segment_environment(cfg), "seconds": time.time() - t0}
 
 
 def store_segment(cfg, batches, writer, state, stats, targets, bar) -> dict:
@@ -170,10 +191,11 @@ def store_segment(cfg, batches, writer, state, stats, targets, bar) -> dict:
 
 
 def open_launcher(cfg) -> Launcher:
-    """``cfg.launcher``'s launcher; a Ray worker gets this process's kernel pin (:data:`fanav_trl.kernels.PIN`)."""
+    """``cfg.launcher``'s launcher; a Ray worker gets this process's kernel pin (:data:`fanav_trl.kernels.PIN`)
+    and float mode (denormals flushed or not)."""
     env = {k: os.environ[k] for k in (*kernels.PIN, kernels.SWITCH) if k in os.environ}
     try:
-        return make_launcher(cfg.launcher, **asdict(cfg.ray), env_vars=env)
+        return make_launcher(cfg.launcher, **asdict(cfg.ray), env_vars=env, flush_denormal=denormals_flushed())
     except ValueError as e:
         raise SystemExit(f"[collect] {e}") from None
 
@@ -184,13 +206,20 @@ class AheadSegments:
     With ``inject=none`` a segment's content depends on ``(cfg, segment)`` only, so up to ``in_flight``
     segments run at once and those past the end are cancelled.  With ``inject=near_miss`` the next
     segment's ``p_arm`` is adapted from the last one, so one segment runs at a time (no speed-up, the same
-    rows).  A piece whose kernels differ from this process's is refused in one line."""
+    rows).  A piece simulated in another :func:`segment_environment` than this process's (other kernels,
+    float mode, library versions or policy file) is refused in one line, and so is a segment (``workers``
+    CPUs on one node) that no node can hold."""
 
     def __init__(self, cfg, launcher: Launcher):
         self.cfg, self.launcher = cfg, launcher
+        largest = launcher.largest_node_cpus()
+        if cfg.workers > largest:
+            raise SystemExit(f"[collect] workers={cfg.workers}: a segment is one task of {cfg.workers} CPUs on one "
+                             f"node, and the largest Ray node has {largest}; lower workers (more segments run "
+                             "at once instead: in_flight)")
         self.window = 1 if cfg.inject == "near_miss" else (cfg.in_flight or max(1, launcher.cpus() // cfg.workers))
         self.flight: dict[int, tuple[float, object]] = {}
-        self.kernels = kernels.in_force()
+        self.environment = segment_environment(cfg)
 
     def _submit(self, segment: int, p_arm: float) -> None:
         handle = self.launcher.submit(simulate_segment, (self.cfg, segment, p_arm), num_cpus=self.cfg.workers,
@@ -203,12 +232,13 @@ class AheadSegments:
         for k in range(segment, segment + self.window):
             if k not in self.flight:
                 self._submit(k, p_arm)
-        piece = self.launcher.result(self.flight.pop(segment)[1])
-        if piece["kernels"] != self.kernels:
-            diff = kernels.differences(piece["kernels"], self.kernels)
-            raise SystemExit(f"[collect] segment {segment} was simulated under other numeric kernels than this "
-                             f"process's (differs in: {diff}); give the Ray nodes this machine's numpy and torch, "
-                             "or collect with launcher=local")
+        piece = self.launcher.result(self.flight[segment][1])  # still in flight (cancelled on close) until here
+        del self.flight[segment]
+        if piece["environment"] != self.environment:
+            diff = kernels.differences(_flat(piece["environment"]), _flat(self.environment))
+            raise SystemExit(f"[collect] segment {segment} was simulated in another environment than this "
+                             f"process's (differs in: {diff}); give the Ray nodes this machine's libraries and "
+                             "policy file, or collect with launcher=local")
         return piece
 
     def close(self) -> None:

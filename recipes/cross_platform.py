@@ -25,9 +25,10 @@ A comparison's published actors (``actors=results/full/actors``)
 evaluates every method x seed published there, each selected actor once on each condition, and
 reports one row per method, robot and room: the rate over its seeds x trials x tasks with the
 comparison's interval (seeds resampled, then tasks), and the paired difference to ``BC`` on the same
-tasks (:func:`fanav_trl.stats.paired_difference`, seed i with seed i).  The TurtleBot in the static
-rooms is the comparison's own evaluation (its ``table.md``), so those conditions are skipped
-(``own=1`` runs them too).  Each evaluation is cached beside its actor
+tasks (:func:`fanav_trl.stats.paired_difference`, seed s with seed s; left empty where the seeds
+differ).  Actors of one comparison only (one fingerprint in ``selection.json``, or ``fingerprint=``).
+The TurtleBot in the static rooms is the comparison's own evaluation (its ``table.md``), so those
+conditions are skipped (``own=1`` runs them too).  Each evaluation is cached beside its actor
 (:func:`fanav_trl.evaluate.evaluate_cached`), so an interrupted run resumes; ``workers`` evaluate at
 once.  ``policies=`` (empty) leaves the fixed policies out.  Extra files: ``methods.csv`` /
 ``methods.md``.
@@ -74,6 +75,7 @@ class CrossPlatformOptions:
     out: str = "results/cross_platform"
     actors: str = ""  # a comparison's published actors folder (with selection.json): every method x seed
     own: bool = False  # actors: also the TurtleBot in the static rooms (the comparison's own evaluation)
+    fingerprint: str = ""  # actors: the comparison whose actors to take, when selection.json holds several
     workers: int = 1  # actors: evaluations at once (one process each)
 
 
@@ -89,15 +91,26 @@ def unreachable(room: str, robot: str, trials: int, tasks: int) -> int:
     return int((~grid.reachable(t[:, :2], t[:, 3:5])).sum())
 
 
-def published(folder: Path) -> dict[str, list[tuple[int, Path]]]:
-    """``{method: [(seed, actor file), ...]}`` of a published actors folder, in the order of
-    ``selection.json``; a missing or changed file is refused in one line."""
+def published(folder: Path, fingerprint: str = "") -> dict[str, list[tuple[int, Path]]]:
+    """``{method: [(seed, actor file), ...]}`` of a published actors folder (BC first, seeds in order): the
+    entries of ``selection.json`` with ``fingerprint`` (its one fingerprint when empty; several are refused:
+    actors of different comparisons are not pooled); a missing or changed file is refused in one line."""
     sel_path = folder / SELECTION
     if not sel_path.is_file():
         raise SystemExit(f"actors={folder}: no {SELECTION} there; point actors= at a folder that "
                          "recipes/compare.py published (e.g. results/full/actors)")
+    entries = json.loads(sel_path.read_text())
+    tags = sorted({e.get("fingerprint") for e in entries.values()})
+    if not fingerprint and len(tags) > 1:
+        raise SystemExit(f"actors={folder}: {SELECTION} holds actors of {len(tags)} comparisons (fingerprints "
+                         f"{', '.join(map(str, tags))}); pick one with fingerprint=")
+    want = fingerprint or tags[0]
+    if want not in tags:
+        raise SystemExit(f"fingerprint={want}: no actor of {folder} has it (there: {', '.join(map(str, tags))})")
     out: dict[str, list[tuple[int, Path]]] = {}
-    for name, e in json.loads(sel_path.read_text()).items():
+    for name, e in entries.items():
+        if e.get("fingerprint") != want:
+            continue
         path = folder / name
         if not path.is_file() or file_sha1(path) != e.get("sha1"):
             raise SystemExit(f"actors={folder}: {name} is missing or differs from the file {SELECTION} records; "
@@ -117,38 +130,40 @@ def interval_cells(row: dict, outcomes: dict, n_boot: int) -> dict:
 def evaluate_published(opts, rooms) -> tuple[list[dict], dict]:
     """Every published method x seed on every condition: one row per method, robot and room."""
     folder = ROOT / opts.actors if not Path(opts.actors).is_absolute() else Path(opts.actors)
-    runs = published(folder)
+    runs = published(folder, opts.fingerprint)
+    conditions = [(robot, room, kind) for robot in _names(opts.robots) for room, kind in rooms
+                  if opts.own or not (robot == "turtlebot" and kind == "static")]
+    if not conditions:
+        raise SystemExit("actors=: no condition left to evaluate (the TurtleBot in the static rooms is the "
+                         "comparison's own evaluation); add robots=go2 or dynamic rooms, or set own=1")
     rows, seconds, by = [], {}, {}
-    for robot in _names(opts.robots):
-        for room, kind in rooms:
-            if robot == "turtlebot" and kind == "static" and not opts.own:
-                continue
-            kw = dict(scenarios=[room], trials=opts.trials, tasks=opts.tasks, robot=robot, keep_trajectories=False,
-                      check_reachable=False)
-            for method, seeds in runs.items():
-                t0 = time.perf_counter()
-                res = evaluate_cached([p for _, p in seeds], workers=opts.workers, **kw)
-                seconds[f"{method}/{robot}/{room}"] = round(time.perf_counter() - t0, 1)
-                (name,) = list(res[0].episodes)
-                outcomes = {k: np.stack([r.episodes[name][k].numpy().reshape(opts.trials, -1) for r in res])
-                            for k in ("success", "collision", "timeout")}
-                by[(method, robot, name)] = outcomes
-                row = interval_cells({"method": display_name(method), "seeds": len(seeds), "robot": robot,
-                                      "room": name, "kind": kind,
-                                      "unreachable": unreachable(room, robot, opts.trials, opts.tasks)},
-                                     outcomes, opts.n_boot)
-                base = by.get(("bc", robot, name))
-                for m, k in (("SR", "success"), ("CR", "collision")):
-                    d = (None, None, None)
-                    if base is not None and method != "bc" and base[k].shape == outcomes[k].shape:
-                        d = paired_difference(outcomes[k].reshape(len(seeds), -1), base[k].reshape(len(seeds), -1),
-                                              n_boot=opts.n_boot)
-                    row[f"{m}_vs_BC"], row[f"{m}_vs_BC_lo"], row[f"{m}_vs_BC_hi"] = (
-                        tuple(None if x is None else round(x, 2) for x in d))
-                rows.append(row)
-                print(f"{display_name(method)}/{robot}/{name}: SR {row['SR']:.1f} [{row['SR_lo']:.1f}, "
-                      f"{row['SR_hi']:.1f}]  CR {row['CR']:.1f} [{row['CR_lo']:.1f}, {row['CR_hi']:.1f}]  "
-                      f"({seconds[f'{method}/{robot}/{room}']} s)", flush=True)
+    for robot, room, kind in conditions:
+        kw = dict(scenarios=[room], trials=opts.trials, tasks=opts.tasks, robot=robot, keep_trajectories=False,
+                  check_reachable=False)
+        for method, seeds in runs.items():
+            t0 = time.perf_counter()
+            res = evaluate_cached([p for _, p in seeds], workers=opts.workers, **kw)
+            seconds[f"{method}/{robot}/{room}"] = round(time.perf_counter() - t0, 1)
+            (name,) = list(res[0].episodes)
+            outcomes = {k: np.stack([r.episodes[name][k].numpy().reshape(opts.trials, -1) for r in res])
+                        for k in ("success", "collision", "timeout")}
+            by[(method, robot, name)] = ([sd for sd, _ in seeds], outcomes)
+            row = interval_cells({"method": display_name(method), "seeds": len(seeds), "robot": robot,
+                                  "room": name, "kind": kind,
+                                  "unreachable": unreachable(room, robot, opts.trials, opts.tasks)},
+                                 outcomes, opts.n_boot)
+            base_seeds, base = by.get(("bc", robot, name), (None, None))
+            for m, k in (("SR", "success"), ("CR", "collision")):
+                d = (None, None, None)  # paired only seed for seed: BC's seeds must be the same ids
+                if base is not None and method != "bc" and base_seeds == [sd for sd, _ in seeds]:
+                    d = paired_difference(outcomes[k].reshape(len(seeds), -1), base[k].reshape(len(seeds), -1),
+                                          n_boot=opts.n_boot)
+                row[f"{m}_vs_BC"], row[f"{m}_vs_BC_lo"], row[f"{m}_vs_BC_hi"] = (
+                    tuple(None if x is None else round(x, 2) for x in d))
+            rows.append(row)
+            print(f"{display_name(method)}/{robot}/{name}: SR {row['SR']:.1f} [{row['SR_lo']:.1f}, "
+                  f"{row['SR_hi']:.1f}]  CR {row['CR']:.1f} [{row['CR_lo']:.1f}, {row['CR_hi']:.1f}]  "
+                  f"({seconds[f'{method}/{robot}/{room}']} s)", flush=True)
     return rows, seconds
 
 

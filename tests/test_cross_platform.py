@@ -86,3 +86,33 @@ def test_a_folder_without_selection_or_with_a_changed_actor_is_refused_in_one_li
     (changed / "bc_seed1.pt").write_bytes((actors / "bc_seed0.pt").read_bytes())
     with pytest.raises(SystemExit, match=r"bc_seed1.pt is missing or differs from the file selection.json records"):
         xp.main([f"actors={changed}", f"out={tmp_path / 'out'}", *ARGS])
+
+
+def test_seeds_pair_by_id_and_actors_of_two_comparisons_are_not_pooled(tmp_path):
+    from fanav_trl.publish import digest
+
+    root, chosen = tmp_path / "cmp", {}
+    for method, seeds in (("bc", (0, 1)), ("iql_ca", (0, 2))):  # IQL-CA's seed 2 has no BC partner
+        for seed in seeds:
+            torch.manual_seed(seed)
+            actor = make_actor(40, [0.0, -ROB.w_max], [ROB.v_max, ROB.w_max], hidden=(32, 32))
+            chosen.setdefault(method, {})[seed] = (save_actor(actor, root / "runs" / method / f"s{seed}.pt"), 0, None)
+    save_actors(root, chosen, {"dataset": "micro"}, name="micro", rule="final", robot="turtlebot")
+    args = [f"actors={root / 'actors'}", "policies=", "robots=go2", "rooms=SEnv1", "dynamic=", "trials=1", "tasks=2",
+            "n_boot=100"]
+    assert xp.main([*args, f"out={tmp_path / 'out'}"]) == 0
+    bc, ca = _rows(tmp_path / "out" / "methods.csv")
+    assert (bc["method"], ca["method"]) == ("BC", "IQL-CA")
+    assert ca["SR_vs_BC"] == ca["CR_vs_BC"] == ""  # seeds {0, 2} are not BC's {0, 1}: nothing is paired
+    # a later comparison publishes into the same folder: its actors are not pooled with these
+    other = save_actor(make_actor(40, [0.0, -ROB.w_max], [ROB.v_max, ROB.w_max], hidden=(32, 32)), root / "o.pt")
+    save_actors(root, {"iql_so": {0: (other, 0, None)}}, {"dataset": "other"}, name="other", rule="final",
+                robot="turtlebot")
+    with pytest.raises(SystemExit, match=r"holds actors of 2 comparisons \(fingerprints .*\); pick one with "
+                                         r"fingerprint=") as e:
+        xp.main([*args, f"out={tmp_path / 'two'}"])
+    assert "\n" not in str(e.value)
+    assert xp.main([*args, f"out={tmp_path / 'one'}", f"fingerprint={digest({'dataset': 'micro'})}"]) == 0
+    assert [r["method"] for r in _rows(tmp_path / "one" / "methods.csv")] == ["BC", "IQL-CA"]
+    with pytest.raises(SystemExit, match=r"^actors=: no condition left to evaluate"):
+        xp.main([*args, "robots=turtlebot", f"out={tmp_path / 'none'}", f"fingerprint={digest({'dataset': 'micro'})}"])

@@ -241,6 +241,7 @@ def test_unreachable_or_malformed_ray_address_is_one_line(local_ray, dataset, tm
 # ---------------------------------------------------------------------------------------- collection
 import fanav_trl.collect as collect_lib  # noqa: E402
 from fanav_trl.learn.data import OUTCOMES, load_dataset  # noqa: E402
+from fanav_trl.segments import denormals_flushed  # noqa: E402
 
 DEMO = Path(__file__).resolve().parents[1] / "results" / "demonstrator" / "demonstrator.pt"
 # the committed demonstrator at its default noise, no injection: segments of 600 frames, 900 rows
@@ -289,29 +290,41 @@ def test_collection_on_ray_gives_local_rows_and_a_killed_segment_is_retried(loca
         def submit(self, fn, args, **kw):
             return super().submit(dies_once, args, **kw)
 
-    monkeypatch.setattr(collect_lib, "open_launcher", lambda cfg: Dying(max_retries=1))
+    # begun here (one segment), resumed on Ray: launcher and in_flight are not part of the dataset's identity
+    collect_lib.run(_parse(tmp_path / "ray", NATURAL, "max_segments=1"))
+    # as open_launcher builds it: the workers in this process's float mode (else every segment is refused)
+    monkeypatch.setattr(collect_lib, "open_launcher",
+                        lambda cfg: Dying(max_retries=1, flush_denormal=denormals_flushed()))
     meta = collect_lib.run(_parse(tmp_path / "ray", NATURAL, "launcher=ray", "in_flight=2"))
     assert meta["complete"]
     same_collection(tmp_path / "ray", tmp_path / "local")
     segments = meta["state"]["segment"]
-    assert segments >= 2  # segments 0 and 1 (killed once), two at a time: the one past the end is cancelled
+    assert segments >= 2  # segment 0 here, then 1 (killed once) on Ray, two at a time
     tries = sorted(p.name for p in attempts.iterdir())
-    # segment 1 ran twice (killed, retried), every stored segment once; at most one segment simulated past the end
-    assert "1.0" in tries and "1.1" in tries
-    assert {f"{k}.0" for k in range(segments)} <= set(tries)
-    assert len(tries) - 1 - segments in (0, 1), tries
+    # segment 1 ran twice (killed, retried), every later stored segment once, segment 0 never on Ray (committed);
+    # at most one segment simulated past the end (cancelled)
+    assert "1.0" in tries and "1.1" in tries and not any(t.startswith("0.") for t in tries)
+    assert {f"{k}.0" for k in range(1, segments)} <= set(tries)
+    assert len(tries) - segments in (0, 1), tries
 
 
-def test_segment_from_other_kernels_or_bad_launcher_is_refused_in_one_line(tmp_path):
+def test_segment_from_other_kernels_or_bad_launcher_is_refused_in_one_line(local_ray, tmp_path):
     cfg = _parse(tmp_path / "ds", NEAR_MISS, "total=100")
     src = collect_lib.AheadSegments(cfg, LocalLauncher())
-    src.kernels = {**src.kernels, "aten": "avx512"}  # as if this driver computed with AVX-512 kernels
-    with pytest.raises(SystemExit, match=r"^\[collect\] segment 0 was simulated under other numeric kernels than "
-                                         r"this process's \(differs in: aten \('.*' != 'avx512'\)\)") as e:
+    flushed = denormals_flushed()
+    src.environment["kernels"]["aten"] = "OTHER"  # as if this driver computed with other ATen kernels
+    src.environment["flush_denormal"] = not flushed  # and in the other float mode
+    with pytest.raises(SystemExit, match=rf"^\[collect\] segment 0 was simulated in another environment than "
+                                         rf"this process's \(differs in: flush_denormal \({flushed} != "
+                                         rf"{not flushed}\), kernels.aten \('.*' != 'OTHER'\)\)") as e:
         src.take(0, cfg.p_arm)
     assert "\n" not in str(e.value)
     with pytest.raises(SystemExit, match="launcher='slurm': use local or ray"):
         collect_lib.run(_parse(tmp_path / "bad", NEAR_MISS, "launcher=slurm"))
+    with pytest.raises(SystemExit, match=r"^\[collect\] workers=3: a segment is one task of 3 CPUs on one node, and "
+                                         r"the largest Ray node has 2; lower workers") as e:
+        collect_lib.run(_parse(tmp_path / "big", NEAR_MISS, "launcher=ray", "workers=3"))
+    assert "\n" not in str(e.value) and ray.is_initialized()  # refused before any task; the module's Ray kept
     with pytest.raises(SystemExit, match="in_flight=-1 must be >= 0"):
         collect_lib.run(_parse(tmp_path / "bad", NEAR_MISS, "in_flight=-1"))
     assert not (tmp_path / "bad").exists()
