@@ -13,6 +13,8 @@ demonstrator:
 - runs/demonstrator/demonstrator.pt
 methods:
 - bc
+- iql_so
+- iql_ca
 seeds:
 - 0
 - 1
