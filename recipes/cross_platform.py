@@ -167,16 +167,19 @@ def evaluate_published(opts, rooms) -> tuple[list[dict], dict]:
     return rows, seconds
 
 
-def write_methods(out: Path, rows: list[dict], opts) -> None:
-    fields = list(rows[0])
-
+def write_rows(path: Path, rows: list[dict]) -> None:
+    """``rows`` as a CSV file (the first row's keys as the header), written atomically."""
     def write_csv(tmp: str) -> None:
         with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=fields)
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
 
-    atomic_write(out / "methods.csv", write_csv)
+    atomic_write(path, write_csv)
+
+
+def write_methods(out: Path, rows: list[dict], opts) -> None:
+    write_rows(out / "methods.csv", rows)
 
     def diff(r, m):
         return "" if r[f"{m}_vs_BC"] is None else \
@@ -233,15 +236,7 @@ def main(argv: list[str]) -> int:
     if not rows:  # only the published actors
         atomic_write(out / "meta_methods.json", lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2) + "\n"))
         return 0
-    fields = list(rows[0])
-
-    def write_csv(tmp: str) -> None:
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=fields)
-            w.writeheader()
-            w.writerows(rows)
-
-    atomic_write(out / "table.csv", write_csv)
+    write_rows(out / "table.csv", rows)
     lines = [f"# Committed policies across platforms ({opts.trials} x {opts.tasks} tasks per room; 95% bootstrap "
              f"intervals over tasks)", "",
              "| policy | robot | room | SR % | CR % | TR % | unreachable |", "|---|---|---|---|---|---|---|"]
