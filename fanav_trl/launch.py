@@ -98,8 +98,17 @@ class Launcher:
 
     def map(self, fn: Callable, pieces: Sequence[tuple], *, num_cpus: float = 1,
             names: Sequence[str] | None = None) -> list:
-        """``[fn(*args) for args in pieces]``, in the order of ``pieces``."""
-        raise NotImplementedError
+        """``[fn(*args) for args in pieces]``, in the order of ``pieces`` (all submitted first; the rest
+        cancelled when one fails)."""
+        names = list(names) if names is not None else [f"{getattr(fn, '__name__', 'piece')} {i}"
+                                                       for i in range(len(pieces))]
+        handles = [self.submit(fn, args, num_cpus=num_cpus, name=n) for n, args in zip(names, pieces)]
+        try:
+            return [self.result(h) for h in handles]
+        except BaseException:
+            for h in handles:
+                self.cancel(h)
+            raise
 
     def submit(self, fn: Callable, args: tuple, *, num_cpus: float = 1, name: str | None = None):
         """Start ``fn(*args)`` (where the launcher runs pieces); returns a handle for :meth:`result`."""
@@ -133,9 +142,6 @@ class Launcher:
 
 class LocalLauncher(Launcher):
     """Every piece in this process, one after another (a submitted piece runs when its result is asked for)."""
-
-    def map(self, fn, pieces, *, num_cpus=1, names=None) -> list:
-        return [fn(*args) for args in pieces]
 
     def submit(self, fn, args, *, num_cpus=1, name=None):
         return (fn, tuple(args))
@@ -223,17 +229,6 @@ class RayLauncher(Launcher):
             raise ValueError(f"ray.address={address!r}: Ray did not start or connect "
                              f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
         self.started = True
-
-    def map(self, fn, pieces, *, num_cpus=1, names=None) -> list:
-        names = list(names) if names is not None else [f"{getattr(fn, '__name__', 'piece')} {i}"
-                                                       for i in range(len(pieces))]
-        handles = [self.submit(fn, args, num_cpus=num_cpus, name=n) for n, args in zip(names, pieces)]
-        try:
-            return [self.result(h) for h in handles]
-        except BaseException:
-            for h in handles:
-                self.cancel(h)
-            raise
 
     def submit(self, fn, args, *, num_cpus=1, name=None):
         options = dict(num_cpus=num_cpus, max_retries=self.max_retries, retry_exceptions=False,
