@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -155,8 +156,12 @@ def save_actors(folder: str | Path, chosen: Mapping, fingerprint: Mapping, *, na
     rows = "\n".join(f"| `{n}` | {display(m)} | {s} | {st} |" for n, (m, s, st, _, _) in files.items())
     last_method = list(chosen)[-1]
     example = out / next(n for n, v in files.items() if v[0] == last_method)
-    if root is not None and example.resolve().is_relative_to(Path(root).resolve()):
-        example = example.resolve().relative_to(Path(root).resolve())
+    if root is not None:  # lexically first (a results folder that is a symlink), then resolved
+        for path, base in ((Path(os.path.abspath(example)), Path(os.path.abspath(root))),
+                           (example.resolve(), Path(root).resolve())):
+            if path.is_relative_to(base):
+                example = path.relative_to(base)
+                break
     text = ACTORS_README.format(name=name, rule=rule, robot=robot, rows=rows, example=example)
     atomic_write(out / "README.md", lambda tmp: Path(tmp).write_text(text), durable=False)
     return {n: v[:3] for n, v in files.items()}

@@ -30,3 +30,22 @@ def test_dataset_fingerprint_follows_the_rows_not_the_folder(tmp_path):
     assert publish.dataset_fingerprint(a) != publish.dataset_fingerprint(b)  # one flipped bit in one row
     with pytest.raises(FileNotFoundError, match="not a dataset folder"):
         publish.dataset_fingerprint(tmp_path / "elsewhere" / "nothing")
+
+
+def test_actors_readme_example_is_relative_to_the_checkout_when_results_is_a_symlink(tmp_path):
+    """A checkout whose results folder links elsewhere (a second worktree) still gets a relative example."""
+    import torch
+
+    from fanav_trl.learn.models import make_actor, save_actor
+
+    torch.manual_seed(0)
+    actor = save_actor(make_actor(40, [0.0, -1.0], [0.5, 1.0], hidden=(8,)), tmp_path / "run" / "actor.pt")
+    (tmp_path / "store" / "full").mkdir(parents=True)
+    checkout = tmp_path / "checkout"
+    (checkout / "results").mkdir(parents=True)
+    (checkout / "results" / "full").symlink_to(tmp_path / "store" / "full")
+    publish.save_actors(checkout / "results" / "full", {"bc": {0: (actor, 7, None)}}, {"dataset": "x"},
+                        name="x", rule="final", robot="turtlebot", root=checkout)
+    text = (tmp_path / "store" / "full" / "actors" / "README.md").read_text()
+    assert 'load_actor("results/full/actors/bc_seed0.pt")' in text
+    assert str(tmp_path) not in text
