@@ -260,8 +260,9 @@ def write_tables(folder: str | Path, evals: Evals, rooms: Sequence[str], *, name
     """Every table of one comparison into ``folder``: ``table.csv`` (:func:`rates_table`),
     ``table_with_paper.csv`` (:func:`side_by_side` with ``paper_path``), ``table_per_model.csv``
     (:func:`per_model_table`, the paper's aggregation; ``seeds`` name its rows, default 0, 1, ...),
-    ``table_ci.*`` and, where a baseline is present, ``paired.*`` with the :func:`resolution_note`.
-    ``name`` and ``shape`` (e.g. ``"1 seed(s) x 3 trials x 10 tasks per room"``) go into the titles.
+    ``table_ci.*``, ``tradeoff.png`` (SR against CR per method with those intervals, one panel per room and
+    Overall) and, where a baseline is present, ``paired.*`` with the :func:`resolution_note`.  ``name`` and ``shape``
+    (e.g. ``"1 seed(s) x 3 trials x 10 tasks per room"``) go into the titles.
 
     Returns our rates table and the Markdown blocks ``ours``, ``both``, ``paper_note``, ``per_model``,
     ``ci`` and ``paired`` (``""`` without a baseline).
@@ -279,8 +280,14 @@ def write_tables(folder: str | Path, evals: Evals, rooms: Sequence[str], *, name
           "per_model": format_table(per_model, title="The paper's aggregation: one trained model per row, mean ± "
                                                      "population std over its own trials (the paper reports one "
                                                      "such row per method)") + "\n\n" + per_model_note(per_model, ours)}
-    md["ci"] = write_ci(folder, ci_table(evals, rooms, n_boot),
-                        f"Ours with 95% bootstrap intervals (seeds, then the tasks of every trial, resampled); {shape}")
+    ci = ci_table(evals, rooms, n_boot)
+    md["ci"] = write_ci(folder, ci, f"Ours with 95% bootstrap intervals (seeds, then the tasks of every trial, "
+                                    f"resampled); {shape}")
+    from fanav_trl.plots import save_tradeoff_figure  # matplotlib only where a figure is drawn
+
+    save_tradeoff_figure(folder / "tradeoff.png", {m: {f"{r} {mt}": per[r][mt] for r in per for mt in ("SR", "CR")}
+                                                   for m, per in ci.items()}, list(next(iter(ci.values()))),
+                         title=f"SR against CR per method, 95% bootstrap; {name}: {shape}")
     rows = paired_rows(evals, rooms, n_boot)
     first = next(iter(evals.values()))
     n_per_room = len(first) * first[0].episodes[rooms[0]].numel()  # seeds x trials x tasks

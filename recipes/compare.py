@@ -18,8 +18,8 @@ tasks only (``select``, ``select_every``), publication of the selected actors (`
 again, in any clone, so a comparison can be built method by method over several sittings), and one
 evaluation of each on the evaluation trials.  ``results/<name>/`` gets Table III's shape with the
 paper's rows beside ours (``table.*``), one row per trained model as the paper aggregates
-(``table_per_model.csv``), bootstrap intervals (``table_ci.*``), paired differences
-(``paired.*``), the Fig.-5 panels, ``episodes.json``, ``summary.json`` (counts, selection, every
+(``table_per_model.csv``), bootstrap intervals (``table_ci.*``), SR against CR (``tradeoff.png``), paired
+differences (``paired.*``), the Fig.-5 panels, ``episodes.json``, ``summary.json`` (counts, selection, every
 sitting's runs and timings), ``config.yaml`` and ``command.txt``.  ``mode=sweep``: IQL-CA over
 ``sweep.ratios`` on validation tasks (``sweep.*``); ``mode=train``: stages 1-2 timed
 (``train_timing.json``).  Every file and rule in detail: docs/results.md.
@@ -171,13 +171,15 @@ def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
         report.rooms_line(rooms, ROOT), md["ours"], md["both"] + "\n\n" + md["paper_note"], md["per_model"], md["ci"],
         md["paired"],
         bc_line,
-        f"![Fig. 5]({fig.name})" if fig else "", f"Command: `{(folder / 'command.txt').read_text().strip()}`")
+        "![SR against CR](tradeoff.png)", f"![Fig. 5]({fig.name})" if fig else "",
+        f"Command: `{(folder / 'command.txt').read_text().strip()}`")
         if x)
     (folder / "table.md").write_text(text + "\n")
     print("\n\n".join(x for x in (md["ours"], md["both"], md["paired"]) if x))
     if bc_line:
         print(bc_line)
-    print(f"[compare] wrote {folder}/ (table.md, table.csv, table_ci.*, paired.*, {fig.name if fig else ''}, "
+    print(f"[compare] wrote {folder}/ (table.md, table.csv, table_ci.*, paired.*, tradeoff.png, "
+          f"{fig.name if fig else ''}, "
           f"actors/, summary.json) in {timings['total_s']:.0f} s")
     return summary
 

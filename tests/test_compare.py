@@ -68,7 +68,8 @@ def test_compare_micro_budget_writes_table_iii_shaped_files(tmp_path, dataset, e
     assert sum(len(paths) for paths, _ in trials) == 4
     out = tmp_path / "res"
     for f in ("table.csv", "table.md", "table_ci.csv", "table_ci.md", "table_with_paper.csv", "paired.csv",
-              "paired.md", "fig5_SEnv3.png", "episodes.json", "summary.json", "config.yaml", "command.txt"):
+              "paired.md", "fig5_SEnv3.png", "tradeoff.png", "episodes.json", "summary.json", "config.yaml",
+              "command.txt"):
         assert (out / f).is_file(), f
     rows = list(csv.DictReader(open(out / "table.csv")))
     assert [(r["method"], r["metric"]) for r in rows] == [

@@ -175,7 +175,7 @@ def test_write_tables_writes_every_table_of_a_comparison(tmp_path):
     ours, md = report.write_tables(tmp_path, EVALS, ROOMS, name="t", shape=shape, n_boot=100, paper_path=PAPER)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["paired.csv", "paired.md", "table.csv", "table_ci.csv",
                                                            "table_ci.md", "table_per_model.csv",
-                                                           "table_with_paper.csv"]
+                                                           "table_with_paper.csv", "tradeoff.png"]
     assert list(read_table(tmp_path / "table_per_model.csv")) == ["BC seed 0", "BC seed 1", "IQL-CA seed 0",
                                                                   "IQL-CA seed 1"]
     assert "| BC seed 1 |" in md["per_model"] and "- IQL-CA: one model's" in md["per_model"]
