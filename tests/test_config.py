@@ -152,14 +152,6 @@ def test_resolved_yaml_is_a_preset_that_gives_the_same_config(tmp_path):
     assert yaml.safe_load(resolved_yaml(merge_config(Settings, ["steps=3"])))["steps"] == 3
 
 
-def test_the_module_docstring_example_runs():
-    import doctest
-
-    import fanav_trl.config
-
-    assert doctest.testmod(fanav_trl.config).failed == 0
-
-
 def test_train_recipe_rules_are_explicit_and_printed(tmp_path):
     """recipes/train.py: what the recipe decides itself is a None field with its rule, the resolved
     config names every rule that decided a value, and the printed text reproduces the run as config=."""

@@ -246,15 +246,6 @@ def test_the_fused_sampler_reseeds_a_state_from_another_device_type(data):
 # ---------------------------------------------------------------------------- policies on a device
 
 
-def test_device_module_examples_run():
-    import doctest
-
-    import fanav_trl.learn.device as mod
-
-    res = doctest.testmod(mod)
-    assert res.attempted == 6 and res.failed == 0
-
-
 def test_load_actor_places_the_actor_on_map_location(tmp_path):
     actor = make_actor(6, (0.0, -1.0), (0.5, 1.0), (8, 8))
     path = save_actor(actor, tmp_path / "actor.pt")

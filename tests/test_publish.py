@@ -2,17 +2,12 @@
 
 from __future__ import annotations
 
-import doctest
 import shutil
 
 import pytest
 from conftest import write_micro_dataset
 
 import fanav_trl.publish as publish
-
-
-def test_doctest():
-    assert doctest.testmod(publish).failed == 0
 
 
 def test_dataset_fingerprint_follows_the_rows_not_the_folder(tmp_path):

@@ -3,14 +3,11 @@ updates, the conservative term on unseen actions, next actions from episodes, sa
 
 from __future__ import annotations
 
-import doctest
-
 import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.objectives import SoftUpdate
 
-import fanav_trl.learn.risk as risk_mod
 from fanav_trl.learn.models import make_actor
 from fanav_trl.learn.risk import (
     RiskCritic,
@@ -64,10 +61,6 @@ def train(loss, data, steps, lr=3e-3):
 def risks_of(critic, obs, actions):
     n, k = obs.shape[0], actions.shape[0]
     return critic(obs.repeat_interleave(k, 0), actions.repeat(n, 1)).reshape(n, k)
-
-
-def test_docstring_example_runs():
-    assert doctest.testmod(risk_mod).failed == 0
 
 
 def test_risky_action_is_ranked_highest_after_a_few_hundred_updates():

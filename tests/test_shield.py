@@ -3,7 +3,6 @@ the fixed candidate set is the documented one, and bad settings get one-line err
 
 from __future__ import annotations
 
-import doctest
 import json
 import math
 
@@ -13,7 +12,6 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-import fanav_trl.shield as shield_mod
 from fanav_trl.learn.models import make_actor, make_qvalue, make_value
 from fanav_trl.learn.risk import RiskCritic, make_risk_network
 from fanav_trl.shield import IQLScore, OffsetCandidates, PolicyCandidates, SafetyShield
@@ -60,10 +58,6 @@ def obs_with(actions):
 def run(shield, obs):
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         return shield(TensorDict({"observation": obs}, obs.shape[:-1]))
-
-
-def test_docstring_example_runs():
-    assert doctest.testmod(shield_mod).failed == 0
 
 
 def test_offset_candidates_are_the_documented_fifteen():

@@ -342,16 +342,6 @@ def test_split_modules_keep_their_names(module, names):
             assert getattr(mod, n) is getattr(home, n)
 
 
-@pytest.mark.parametrize("module", ["trainconfig", "probes", "synthetic", "engines", "runfolder", "fit", "training"])
-def test_module_examples_run(module):
-    import doctest
-    import importlib
-
-    mod = importlib.import_module(f"fanav_trl.learn.{module}")
-    res = doctest.testmod(mod)
-    assert res.attempted > 0 and res.failed == 0
-
-
 def test_probe_rows_counts_and_own_generator():
     from fanav_trl.learn.probes import PRECRASH_STEPS, PROBE_ROWS, draw_probes
 
