@@ -86,15 +86,13 @@ def results_folder(cfg: dict) -> Path:
     return ROOT / "results" / cfg["name"] if not Path(cfg["name"]).is_absolute() else Path(cfg["name"])
 
 
-def _prepare(cfg: dict, argv: list[str], prefix: str = "") -> Path:
-    """``results/<name>/`` with the resolved settings and the command; ``prefix`` keeps a sweep's
-    ``sweep_config.yaml`` / ``sweep_command.txt`` apart from the comparison's files in the same folder."""
-    folder = results_folder(cfg)
-    folder.mkdir(parents=True, exist_ok=True)
+def _write_settings(folder: Path, cfg: dict, argv: list[str], prefix: str = "") -> None:
+    """The resolved settings and the command beside the outputs they produced, written with those outputs
+    (a sitting that stops early leaves the last finished sitting's pair in place); ``prefix`` keeps a
+    sweep's ``sweep_config.yaml`` / ``sweep_command.txt`` apart from the comparison's files."""
     (folder / f"{prefix}config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     cmd = "python recipes/compare.py " + " ".join(shlex.quote(a) for a in argv)
     (folder / f"{prefix}command.txt").write_text(cmd.strip() + "\n")
-    return folder
 
 
 def _timed(timings: dict, key: str, fn, *args, **kw):
@@ -107,7 +105,8 @@ def _timed(timings: dict, key: str, fn, *args, **kw):
 def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
     t_start = time.time()
     Evaluator(**eval_kwargs(cfg))  # unknown rooms / too few tasks: refuse before any work
-    folder = _prepare(cfg, argv)
+    folder = results_folder(cfg)
+    folder.mkdir(parents=True, exist_ok=True)
     timings: dict = {}
     dataset, meta = _timed(timings, "data_s", stage_data, cfg, launcher)
     from fanav_trl.learn.data import load_dataset
@@ -135,6 +134,7 @@ def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
     rooms = list(next(iter(evals.values()))[0].episodes)  # room names (the config may hold paths)
     e = cfg["eval"]
     shape = f"{len(cfg['seeds'])} seed(s) x {e['trials']} trials x {e['tasks']} tasks per room"
+    _write_settings(folder, cfg, argv)
     ours, md = report.write_tables(folder, evals, rooms, name=cfg["name"], shape=shape, n_boot=int(cfg["n_boot"]),
                                    paper_path=PAPER_TABLE, seeds=cfg["seeds"])
     fig = save_figure(folder, cfg, evals)
@@ -193,7 +193,8 @@ def _previous_sittings(folder: Path) -> list:
 
 def run_train(cfg: dict, argv: list[str], launcher=None) -> dict:
     """Stages 1-2 only (data, training), timed: ``train_timing.json`` in ``results/<name>/``."""
-    folder = _prepare(cfg, argv, prefix="train_")
+    folder = results_folder(cfg)
+    folder.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     dataset, _meta = stage_data(cfg, launcher)
     data_s = round(time.time() - t0, 1)
@@ -214,6 +215,7 @@ def run_train(cfg: dict, argv: list[str], launcher=None) -> dict:
         "updates_per_s": round(n * steps / train_s, 1) if fresh else None,
         "hours_for_300k_steps": round(train_s * 300_000 / steps / 3600, 2) if fresh else None,
     }
+    _write_settings(folder, cfg, argv, prefix="train_")
     (folder / "train_timing.json").write_text(json.dumps(timing, indent=1))
     if fresh:
         print(f"[compare] {n} runs x {steps} steps in {train_s:.0f} s = {timing['updates_per_s']:.0f} updates/s "
@@ -230,7 +232,8 @@ def run_sweep(cfg: dict, argv: list[str], launcher=None) -> dict:
     sw = cfg["sweep"]
     kwargs = validation_kwargs(cfg, sw["rooms"], sw["tasks"])
     Evaluator(**kwargs)  # refuse bad rooms / task counts before any work
-    folder = _prepare(cfg, argv, prefix="sweep_")
+    folder = results_folder(cfg)
+    folder.mkdir(parents=True, exist_ok=True)
     dataset, meta = stage_data(cfg, launcher)
     from fanav_trl.learn.data import load_dataset
 
@@ -253,6 +256,7 @@ def run_sweep(cfg: dict, argv: list[str], launcher=None) -> dict:
                                      int(cfg["n_boot"])))
         print(f"[sweep] rho={rho} ({rows[-1]['rho_value']:.4f}): validation SR {rows[-1]['SR']:.1f} "
               f"CR {rows[-1]['CR']:.1f}")
+    _write_settings(folder, cfg, argv, prefix="sweep_")
     md = report.write_sweep(folder, rows, f"IQL-CA over rho, validation tasks ({sw['rooms']}, {sw['tasks']} each), "
                             f"{len(seeds)} seed(s), {cfg['train']['steps']} updates; mean over rooms, 95% bootstrap")
     save_sweep_figure(folder / "sweep.png", rows)

@@ -150,6 +150,23 @@ def test_rerun_of_final_actors_keeps_them_and_their_cached_evaluations(tmp_path,
                                  "iql_ca_seed0.pt": {"method": "IQL-CA", "seed": 0, "step": 20}}
 
 
+def test_a_sitting_stopped_before_its_tables_leaves_the_last_tables_settings(tmp_path, dataset, monkeypatch):
+    """config.yaml / command.txt describe the tables beside them: a later sitting that stops while
+    training (a session ending) must not replace them with its own command."""
+    out = tmp_path / "res"
+    assert compare.main(micro(tmp_path, dataset, "select=final", "methods=bc")) == 0
+    pair = (out / "config.yaml").read_text(), (out / "command.txt").read_text()
+    assert "methods=bc" in pair[1] and yaml.safe_load(pair[0])["methods"] == ["bc"]
+
+    def stopped(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(compare, "stage_train", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        compare.main(micro(tmp_path, dataset, "select=final", "methods=bc,iql_so"))
+    assert ((out / "config.yaml").read_text(), (out / "command.txt").read_text()) == pair
+
+
 def test_method_by_method_sittings_reuse_published_actors_on_a_new_machine(tmp_path, dataset, eval_calls):
     """Sitting 1 trains and publishes BC; sitting 2, on a machine without sitting 1's run folders and eval
     caches, adds IQL-CA: BC is neither trained nor selected again, only evaluated from its published file."""
