@@ -54,6 +54,7 @@ from fanav_trl.sim.scenario import Scenario, ScenarioError, Task, load_robot, lo
 from fanav_trl.stats import METRICS, overall, room_rates
 
 __all__ = [
+    "cache_file",
     "Evaluator",
     "EvalResult",
     "room_rates",
@@ -466,6 +467,12 @@ def _cache_key(path: Path, kwargs: dict) -> str:
     return hashlib.sha1(raw.encode()).hexdigest()[:16]
 
 
+def cache_file(path: str | Path, **evaluator_kwargs) -> Path:
+    """Where :func:`evaluate_cached` keeps (or would keep) the result of ``path`` under these settings."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.eval_{_cache_key(path, evaluator_kwargs)}.json")
+
+
 def evaluate_cached(paths: Sequence[str | Path], *, workers: int = 1, **evaluator_kwargs) -> list[EvalResult]:
     """:func:`evaluate_checkpoints` that keeps each result beside its actor file.
 
@@ -481,7 +488,7 @@ def evaluate_cached(paths: Sequence[str | Path], *, workers: int = 1, **evaluato
     out: list[EvalResult | None] = [None] * len(paths)
     todo = []
     for i, p in enumerate(paths):
-        cache = p.with_name(f"{p.stem}.eval_{_cache_key(p, evaluator_kwargs)}.json")
+        cache = cache_file(p, **evaluator_kwargs)
         if cache.is_file():
             out[i] = EvalResult.from_json(json.loads(cache.read_text()))
         else:

@@ -260,3 +260,37 @@ def save_tradeoff_figure(path: str | os.PathLike, points: dict, rooms: Sequence[
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
+
+
+__all__ += ["save_budget_figure"]
+
+
+def save_budget_figure(path: str | os.PathLike, rows: Sequence[dict], *, title: str = "", dpi: int = 120) -> Path:
+    """Validation SR and CR (with their intervals) against the number of updates, one line per method.
+
+    ``rows``: one mapping per (method, step) with ``method``, ``step`` and ``SR``, ``SR_lo``, ``SR_hi``,
+    ``CR``, ``CR_lo``, ``CR_hi`` in % (``recipes/budget_curve.py``'s rows).  Returns the written path.
+    """
+    if not rows:
+        raise ValueError("save_budget_figure needs at least one row (method, step, SR, SR_lo, ...)")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.6))
+    for ax, metric in zip(axes, ("SR", "CR"), strict=True):
+        for k, m in enumerate(methods):
+            mine = sorted((r for r in rows if r["method"] == m), key=lambda r: r["step"])
+            x = np.array([r["step"] for r in mine]) / 1000.0
+            y, lo, hi = (np.array([r[f"{metric}{s}"] for r in mine]) for s in ("", "_lo", "_hi"))
+            ax.errorbar(x + (k - (len(methods) - 1) / 2) * 2.0, y, yerr=[y - lo, hi - y], marker="os^Dv"[k % 5],
+                        capsize=3, label=m)  # methods side by side at each step
+        ax.set_xlabel("updates [thousands]")
+        ax.set_ylabel(f"validation {metric} [%]")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
