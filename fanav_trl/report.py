@@ -188,20 +188,23 @@ def write_ci(folder: str | Path, ci: dict, title: str) -> str:
 
 
 # ---------------------------------------------------------------------------------------- paired differences
-def paired_rows(evals: Evals, rooms: Sequence[str], n_boot: int, baselines: Sequence[str] = ("bc", "iql_so")
-                ) -> list[dict]:
+def paired_rows(evals: Evals, rooms: Sequence[str], n_boot: int,
+                baselines: Sequence[str] = ("bc", "iql_so", "iql_ca")) -> list[dict]:
     """Paired per-task differences (pp) of each method minus each baseline present, per room and ``Overall``.
 
     One row per (baseline, method, metric SR / CR, room): ``method``, ``baseline`` (display names),
-    ``room``, ``metric``, ``diff``, ``lo``, ``hi``.  A method with another seed count than the
-    baseline has no pairing and no rows.
+    ``room``, ``metric``, ``diff``, ``lo``, ``hi``.  Each pair appears once: a method that is an earlier
+    baseline is not paired again with a later one (IQL-CA - IQL-SO, never IQL-SO - IQL-CA).  A method
+    with another seed count than the baseline has no pairing and no rows.
     """
     rows = []
+    done: list[str] = []
     for base in baselines:
         if base not in evals:
             continue
+        done.append(base)
         for m in evals:
-            if m == base or len(evals[m]) != len(evals[base]):
+            if m in done or len(evals[m]) != len(evals[base]):
                 continue
             names = {"method": display_name(m), "baseline": display_name(base)}
             for metric in ("SR", "CR"):

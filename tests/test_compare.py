@@ -94,9 +94,11 @@ def test_compare_micro_budget_writes_table_iii_shaped_files(tmp_path, dataset, e
     ci = list(csv.DictReader(open(out / "table_ci.csv")))
     assert len(ci) == 12 and all(float(r["SEnv1_lo"]) <= float(r["SEnv1_mean"]) <= float(r["SEnv1_hi"]) for r in ci)
     paired = list(csv.DictReader(open(out / "paired.csv")))
-    # vs BC: 3 methods; vs IQL-SO: 3 methods; x (SR, CR) x (3 rooms + Overall)
-    assert len(paired) == 2 * 3 * 2 * 4
-    assert {r["baseline"] for r in paired} == {"BC", "IQL-SO"}
+    # vs BC: 3 methods; vs IQL-SO: IQL-DM, IQL-CA; vs IQL-CA: IQL-DM; x (SR, CR) x (3 rooms + Overall)
+    assert len(paired) == (3 + 2 + 1) * 2 * 4
+    assert sorted({(r["method"], r["baseline"]) for r in paired}) == [
+        ("IQL-CA", "BC"), ("IQL-CA", "IQL-SO"), ("IQL-DM", "BC"), ("IQL-DM", "IQL-CA"), ("IQL-DM", "IQL-SO"),
+        ("IQL-SO", "BC")]
     # episodes: 2 tasks per room per method, outcome flags consistent with the table
     eps = json.loads((out / "episodes.json").read_text())
     sr1 = 100 * sum(eps["BC"]["0"]["SEnv1"]["success"][0]) / 2

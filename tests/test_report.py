@@ -99,6 +99,11 @@ def test_paired_rows_known_differences(tmp_path):
     assert by["SR", "SEnv2"]["diff"] == pytest.approx(90.0)
     assert (by["CR", "SEnv2"]["diff"], by["CR", "SEnv2"]["lo"], by["CR", "SEnv2"]["hi"]) == (-100.0, -100.0, -100.0)
     assert by["SR", "Overall"]["diff"] == pytest.approx(55.0)  # (20 + 90) / 2
+    # each pair once: with BC, IQL-SO, IQL-CA and FISOR, every method against each earlier baseline
+    four = {"bc": EVALS["bc"], "iql_so": EVALS["bc"], "iql_ca": EVALS["iql_ca"], "fisor": EVALS["iql_ca"]}
+    pairs = list(dict.fromkeys((r["method"], r["baseline"]) for r in report.paired_rows(four, ROOMS, n_boot=50)))
+    assert pairs == [("IQL-SO", "BC"), ("IQL-CA", "BC"), ("FISOR-style", "BC"), ("IQL-CA", "IQL-SO"),
+                     ("FISOR-style", "IQL-SO"), ("FISOR-style", "IQL-CA")]
     # a method with another seed count has no pairing
     assert report.paired_rows({"bc": EVALS["bc"], "iql_ca": EVALS["iql_ca"][:1]}, ROOMS, n_boot=50) == []
     md = report.write_paired(tmp_path, rows, ROOMS, "the note")
