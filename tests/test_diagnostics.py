@@ -205,6 +205,16 @@ def test_checkpoint_loader_round_trips_a_real_run(tmp_path, data):
     assert bc.method == "bc" and not bc.has_critic and bc.act(obs).shape == (obs.shape[0], 2)
     with pytest.raises(ValueError, match="no critic"):
         bc.v(obs)
+    # the shield's IQL score from this run: V - min over the twin (target, or online) Q
+    from fanav_trl.shield import IQLScore
+
+    score = IQLScore.from_run(m)
+    assert score.obs_dim == 40
+    torch.testing.assert_close(score(obs, sel["action"]), v_loss - q_tgt.amin(0), atol=1e-6, rtol=0)
+    torch.testing.assert_close(IQLScore.from_run(m, target=False)(obs, sel["action"]), v_loss - q_on.amin(0),
+                               atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="has no critics"):
+        IQLScore.from_run(bc)
 
 
 # ---------------------------------------------------------------------------------------- recipe
