@@ -16,7 +16,13 @@ Adam and a soft target update.  Batches are drawn uniformly from the union of D_
 Output in ``out``: ``risk_critic.pt`` (the trained nets; :func:`fanav_trl.learn.risk.load_risk_critic`,
 ``torch.load(weights_only=True)``), ``risk_critic_<step>.pt`` every ``save_every`` steps,
 ``config.json``, ``log.csv`` (losses, mean predicted and target risk, and on a fixed held-out sample
-of rows: the mean risk on crash rows (cost 1), on the rows just before them, and on D_exp rows).
+of rows: the mean risk on crash rows (cost 1), on the rows just before them, and on D_exp rows), and
+``checkpoint.pt`` (every ``save_every`` steps and at the end: the loss with its target nets, Adam, both
+random generators).  **Resume**: rerun the same command after a kill, or with more ``steps``; training
+continues from ``checkpoint.pt`` and ends bit-identical to an uninterrupted run (the log's rows from the
+checkpoint on are rewritten; the checkpoint step's own row, written again, shows 0 updates/s).  Settings
+other than ``steps``, ``threads`` and ``out`` must match the checkpoint's, else the run is refused in one
+line.
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ from torchrl.objectives import SoftUpdate
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fanav_trl.config import parse_config  # noqa: E402
+from fanav_trl.files import atomic_write  # noqa: E402
 from fanav_trl.keys import (  # noqa: E402
     ACTION,
     EPISODE,
@@ -111,6 +118,35 @@ def split_holdout(td: TensorDict, n: int) -> tuple[TensorDict, TensorDict]:
     return td[:cut], td[cut:]
 
 
+CHECKPOINT = "checkpoint.pt"
+CKPT_FORMAT = "fanav_trl.risk_critic_checkpoint/1"
+RUNTIME = ("steps", "threads", "out")  # may differ on resume (save_every may not: a snapshot draws random numbers)
+
+
+def identity(cfg: Config) -> dict:
+    """The settings a resumed run must share with its checkpoint (all but :data:`RUNTIME`)."""
+    return {k: v for k, v in asdict(cfg).items() if k not in RUNTIME}
+
+
+def read_checkpoint(out: Path, cfg: Config) -> dict | None:
+    """``out/checkpoint.pt`` if there is one, checked against ``cfg``; None for a fresh run."""
+    path = out / CHECKPOINT
+    if not path.is_file():
+        return None
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
+        raise SystemExit(f"risk_critic.py: {path} is not a risk-critic checkpoint; move it away or use another out=")
+    diff = {k: (ck["identity"].get(k), v) for k, v in identity(cfg).items() if ck["identity"].get(k) != v}
+    if diff:
+        raise SystemExit(f"risk_critic.py: {out} holds a run with other settings "
+                         f"({', '.join(f'{k}: {a!r} there, {b!r} here' for k, (a, b) in diff.items())}); "
+                         "rerun with its settings or give another out=")
+    if ck["step"] > cfg.steps:
+        raise SystemExit(f"risk_critic.py: {out} is already at step {ck['step']} > steps={cfg.steps}; "
+                         f"give steps>={ck['step']} or another out=")
+    return ck
+
+
 def masked_means(values: torch.Tensor):
     """``mean(mask)``: the mean of ``values`` where ``mask`` holds (NaN for an empty mask)."""
     return lambda m: float(values[m].mean()) if bool(m.any()) else float("nan")
@@ -151,15 +187,53 @@ def main(argv: list[str] | None = None) -> dict:
                                                  "rows": {"exp": n_exp, "col": n_col, "holdout": hold.shape[0]},
                                                  "obs_dim": obs_dim}, indent=1) + "\n")
     meta = {"dataset": cfg.dataset, "config": asdict(cfg)}
+    head = ["step", "loss_risk", "loss_conservative", "risk_mean", "risk_target_mean", "hold_crash_risk",
+            "hold_before_crash_risk", "hold_exp_risk", "updates_per_s"]
+    start, kept = 0, []
+    ck = read_checkpoint(out, cfg)
+    if ck is not None:  # resume: every state the next update reads (the step's own `after` is done again)
+        loss.load_state_dict(ck["loss"])
+        opt.load_state_dict(ck["optimizer"])
+        g.set_state(ck["generator"])
+        torch.set_rng_state(ck["torch_rng"])
+        start = int(ck["step"])
+        with open(out / "log.csv", newline="") as f:
+            kept = [r for r in list(csv.reader(f))[1:] if int(r[0]) < start]
+        print(f"[risk_critic] resuming {out} from step {start}")
     log_f = open(out / "log.csv", "w", newline="")
     log = csv.writer(log_f)
-    log.writerow(["step", "loss_risk", "loss_conservative", "risk_mean", "risk_target_mean", "hold_crash_risk",
-                  "hold_before_crash_risk", "hold_exp_risk", "updates_per_s"])
+    log.writerows([head, *kept])
     n_col_batch = None if cfg.col_share < 0 else int(round(cfg.col_share * cfg.batch_size))
 
-    # ---- the loop
-    t0, last = time.perf_counter(), 0
-    for step in range(1, cfg.steps + 1):
+    # ---- the loop: one update, then `after` (the log row, the snapshot, the checkpoint)
+    clock = {"t": time.perf_counter(), "step": start}
+
+    def after(step: int, res: dict, rng: tuple) -> None:
+        """What follows the update of ``step``.  ``rng``: both generators' states right after the update
+        (the log's and the snapshot's network copies draw from the global one), which a checkpoint keeps,
+        so that a resumed run does this step's ``after`` again and continues as an uninterrupted one."""
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            critic = RiskCritic.from_loss(loss)
+            r = critic(hold.get(OBSERVATION), hold.get(ACTION)) if hold.shape[0] else torch.zeros(0)
+            mean = masked_means(r)
+            ups = (step - clock["step"]) / max(time.perf_counter() - clock["t"], 1e-9)
+            clock.update(t=time.perf_counter(), step=step)
+            row = [step, res["loss_risk"], res["loss_conservative"], res["risk_mean"], res["risk_target_mean"],
+                   mean(crash), mean(before), mean(hold_is_exp), round(ups, 1)]
+            log.writerow([f"{v:.5g}" if isinstance(v, float) else v for v in row])
+            log_f.flush()
+            print(f"[risk_critic] step {step}/{cfg.steps} loss_risk {row[1]:.4f} cons {row[2]:.4f} held-out risk: "
+                  f"crash {row[5]:.3f} before crash {row[6]:.3f} D_exp {row[7]:.3f} ({ups:.0f} updates/s)")
+        if step % cfg.save_every == 0 and step != cfg.steps:
+            save_risk_critic(loss, out / f"risk_critic_{step}.pt", metadata={**meta, "step": step})
+        if step % cfg.save_every == 0 or step == cfg.steps:
+            state = {"format": CKPT_FORMAT, "step": step, "identity": identity(cfg), "loss": loss.state_dict(),
+                     "optimizer": opt.state_dict(), "torch_rng": rng[0], "generator": rng[1], "res": res}
+            atomic_write(out / CHECKPOINT, lambda tmp: torch.save(state, tmp))
+
+    if ck is not None:
+        after(start, ck["res"], (ck["torch_rng"], ck["generator"]))
+    for step in range(start + 1, cfg.steps + 1):
         if n_col_batch is None:
             idx = torch.randint(union.shape[0], (cfg.batch_size,), generator=g)
         else:
@@ -170,21 +244,9 @@ def main(argv: list[str] | None = None) -> dict:
         (res["loss_risk"] + res["loss_conservative"]).backward()
         opt.step()
         updater.step()
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            critic = RiskCritic.from_loss(loss)
-            r = critic(hold.get(OBSERVATION), hold.get(ACTION)) if hold.shape[0] else torch.zeros(0)
-            mean = masked_means(r)
-            ups = (step - last) / (time.perf_counter() - t0)
-            t0, last = time.perf_counter(), step
-            row = [step, float(res["loss_risk"].detach()), float(res["loss_conservative"].detach()),
-                   float(res["risk_mean"]), float(res["risk_target_mean"]), mean(crash), mean(before),
-                   mean(hold_is_exp), round(ups, 1)]
-            log.writerow([f"{v:.5g}" if isinstance(v, float) else v for v in row])
-            log_f.flush()
-            print(f"[risk_critic] step {step}/{cfg.steps} loss_risk {row[1]:.4f} cons {row[2]:.4f} held-out risk: "
-                  f"crash {row[5]:.3f} before crash {row[6]:.3f} D_exp {row[7]:.3f} ({ups:.0f} updates/s)")
-        if step % cfg.save_every == 0 and step != cfg.steps:
-            save_risk_critic(loss, out / f"risk_critic_{step}.pt", metadata={**meta, "step": step})
+        after(step, {k: float(res[k].detach()) for k in ("loss_risk", "loss_conservative", "risk_mean",
+                                                         "risk_target_mean")},
+              (torch.get_rng_state(), g.get_state()))
     log_f.close()
     path = save_risk_critic(loss, out / "risk_critic.pt", metadata={**meta, "step": cfg.steps})
     print(f"[risk_critic] wrote {path}")

@@ -150,11 +150,9 @@ def test_bad_input_is_refused():
         load_risk_critic("/nonexistent/risk.pt")
 
 
-def test_risk_critic_recipe_trains_on_a_dataset_folder(tmp_path):
-    import json
-
-    from conftest import load_script
-
+@pytest.fixture(scope="module")
+def risk_dataset(tmp_path_factory):
+    """A dataset folder of 20 successful and 10 colliding 6-step episodes (random observations)."""
     from fanav_trl.learn.data import DatasetWriter, Episode
 
     g = torch.Generator().manual_seed(0)
@@ -169,13 +167,22 @@ def test_risk_critic_recipe_trains_on_a_dataset_folder(tmp_path):
             ("next", "success"): end & (outcome == "exp"), ("next", "collision"): end & (outcome == "col"),
             "regime": torch.zeros(length, 1, dtype=torch.int64)}, [length])
 
-    ds = tmp_path / "ds"
+    ds = tmp_path_factory.mktemp("risk") / "ds"
     with DatasetWriter(ds, {"robot": "turtlebot"}, capacity={"exp": 120, "col": 60, "timeout": 0}) as w:
         for i in range(20):
             w.add(Episode(outcome="exp", data=episode("exp"), regime=0, source=i))
         for i in range(10):
             w.add(Episode(outcome="col", data=episode("col"), regime=0, source=100 + i))
         w.commit()
+    return ds
+
+
+def test_risk_critic_recipe_trains_on_a_dataset_folder(tmp_path, risk_dataset):
+    import json
+
+    from conftest import load_script
+
+    ds = risk_dataset
     recipe = load_script("recipes/risk_critic.py", "risk_critic_recipe")
     out = tmp_path / "risk"
     res = recipe.main([f"dataset={ds}", f"out={out}", "steps=30", "hidden=[16,16]", "batch_size=32",
@@ -190,3 +197,48 @@ def test_risk_critic_recipe_trains_on_a_dataset_folder(tmp_path):
     assert torch.load(out / "risk_critic.pt", weights_only=True)["config"]["hidden"] == [16, 16]
     with pytest.raises(SystemExit, match="col_share"):
         recipe.main([f"dataset={ds}", f"out={out}", "col_share=1.5"])
+
+
+def test_risk_critic_recipe_resumes_bit_identically(tmp_path, risk_dataset, monkeypatch):
+    """Extended from its end (steps 20 -> 40) or killed mid-run and rerun: the same nets as one
+    uninterrupted run, and the same log but for the speed column."""
+    from conftest import load_script
+
+    recipe = load_script("recipes/risk_critic.py", "risk_critic_resume")
+    base = [f"dataset={risk_dataset}", "hidden=[16,16]", "batch_size=32", "log_every=10", "holdout=12",
+            "num_sampled_actions=2"]
+
+    def run(out, *extra):
+        return recipe.main([*base, f"out={tmp_path / out}", *extra])
+
+    def nets(out):
+        return torch.load(tmp_path / out / "risk_critic.pt", weights_only=True)["state_dict"]
+
+    def log(out):
+        return [r.split(",")[:-1] for r in (tmp_path / out / "log.csv").read_text().splitlines()]
+
+    run("straight", "steps=40", "save_every=10")
+    run("extended", "steps=20", "save_every=10")
+    assert not all(torch.equal(a, b) for a, b in zip(nets("extended").values(), nets("straight").values()))
+    run("extended", "steps=40", "save_every=10")
+    real = recipe.save_risk_critic
+
+    def killed_at_30(loss, path, metadata=None):
+        if metadata and metadata.get("step") == 30:
+            raise KeyboardInterrupt  # after the step-20 checkpoint, before the step-30 one
+        return real(loss, path, metadata)
+
+    monkeypatch.setattr(recipe, "save_risk_critic", killed_at_30)
+    with pytest.raises(KeyboardInterrupt):
+        run("killed", "steps=40", "save_every=10")
+    assert torch.load(tmp_path / "killed" / "checkpoint.pt", weights_only=True)["step"] == 20
+    monkeypatch.undo()
+    run("killed", "steps=40", "save_every=10")
+    for out in ("extended", "killed"):
+        assert nets(out).keys() == nets("straight").keys()
+        assert all(torch.equal(nets(out)[k], v) for k, v in nets("straight").items()), out
+        assert log(out) == log("straight") and len(log(out)) == 1 + 4, out
+    with pytest.raises(SystemExit, match=r"other settings \(lr: 0.0003 there, 0.001 here\)"):
+        run("extended", "steps=60", "save_every=10", "lr=0.001")
+    with pytest.raises(SystemExit, match="already at step 40 > steps=30"):
+        run("extended", "steps=30", "save_every=10")
