@@ -53,6 +53,7 @@ class CollectSection:  # recipes/collect.py's settings; inject / noise*: its def
     noise_scale: float = 0.424
     noise_std: list[float] = field(default_factory=lambda: [0.05, 0.3])
     noise_corr: float = 0.8
+    calibration: str = ""  # a calibrate=1 file of recipes/collect.py: collect with the noise it chose
     progress: bool = True
 
 
@@ -197,7 +198,8 @@ def fingerprint(cfg: dict, dataset: str) -> dict:
 
 def data_path(cfg: dict) -> str:
     """``dataset``, or the folder a collection with the ``collect`` settings goes to."""
-    tag = settings_tag(cfg["collect"], cfg["robot"])
+    collect = {k: v for k, v in cfg["collect"].items() if k != "calibration" or v}  # unset: the older folder names
+    tag = settings_tag(collect, cfg["robot"])
     return cfg["dataset"] or cfg["data_dir"] or f"data/compare_{Path(cfg['name']).name}_{tag}"
 
 

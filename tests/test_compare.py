@@ -289,6 +289,27 @@ def test_presets_load(budget):
         assert (cfg["select"], cfg["select_every"]) == ("final", 0)
 
 
+def test_the_full_preset_collects_with_the_committed_datasets_settings(tmp_path):
+    """budget=full without dataset= collects as results/datasets/SEnv1_200k_rl/command.txt did: every
+    collection setting its metadata records is the section's (after the calibration file's noise)."""
+    from dataclasses import asdict
+
+    from fanav_trl.collect import CollectConfig
+    from fanav_trl.noise_calibration import load_calibration
+
+    cfg = compare.load_config(["budget=full"])
+    c = cfg["collect"]
+    mine = CollectConfig(out=str(tmp_path / "x"), robot=cfg["robot"], **{**c, "noise_std": tuple(c["noise_std"])})
+    load_calibration(mine)
+    mine = json.loads(json.dumps(asdict(mine)))  # tuples as lists, as the metadata holds them
+    meta = json.loads((ROOT / "results" / "datasets" / "SEnv1_200k_rl" / "metadata.json").read_text())["config"]
+    shared = [k for k in meta if k in mine and k not in ("out", "policy", "calibration")]
+    assert len(shared) >= 20 and {k: mine[k] for k in shared} == {k: meta[k] for k in shared}
+    assert (mine["noise"], mine["noise_scale"], mine["workers"]) == ("sample", 6.0, 1)
+    assert Path(mine["policy"]).resolve() == Path(meta["policy"]).resolve() or \
+        Path(meta["policy"]).name == Path(mine["policy"]).name == "rl_policy.pt"
+
+
 def test_the_device_reaches_training_but_not_the_run_folder_name(tmp_path):
     cpu = compare.load_config(["budget=demo", f"dataset={tmp_path}"])
     gpu = compare.load_config(["budget=demo", f"dataset={tmp_path}", "train.device=cuda:0"])

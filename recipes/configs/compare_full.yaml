@@ -1,7 +1,9 @@
 # The paper's protocol: 200k transitions (9:1) in SEnv1, 300k updates, 5 seeds, 3 x 50 tasks per room.
 # Data: the chosen dataset is the RL data policy's (results/factorial: better for every method on validation
-# tasks): dataset=data/SEnv1_200k_rl, collected by recipes/collect.py policy=results/rl_policy/rl_policy.pt
-# calibration=results/datasets/calibration_rl_policy.json; without dataset= one is collected with collect.policy.
+# tasks): dataset=data/SEnv1_200k_rl, collected by results/datasets/SEnv1_200k_rl/command.txt. Without
+# dataset= the `collect` section below collects with that command's settings (the RL policy at its calibrated
+# noise, one worker) into data/compare_full_...; whether its rows equal data/SEnv1_200k_rl's shows in the
+# dataset fingerprint that every published actor records (a differing collection trains its runs again).
 # Selection rule and cost: each run's snapshots at 50k, 100k, ..., 300k updates (6 candidates) on SEnv1's 100
 # validation tasks (one trial): 6 x 20 runs x 100 = 12,000 episodes, written to summary.json as
 # selection_episodes (every 10k snapshot instead, select_every=0: 30 x 20 x 100 = 60,000 episodes).
@@ -13,10 +15,11 @@ description: >-
 seeds: [0, 1, 2, 3, 4]
 collect:
   total: 200000
-  policy: auto          # the LiDAR demonstrator if its checkpoint exists, else the PlannerExpert
+  policy: results/rl_policy/rl_policy.pt
+  calibration: results/datasets/calibration_rl_policy.json   # its chosen noise (noise=sample, noise_scale 6)
   num_envs: 8
   segment: 20000
-  workers: 2
+  workers: 1
 train:
   steps: 300000
   steps_per_epoch: 1000
