@@ -152,6 +152,21 @@ def test_rerun_of_final_actors_keeps_them_and_their_cached_evaluations(tmp_path,
                                  "iql_ca_seed0.pt": {"method": "IQL-CA", "seed": 0, "step": 20}}
 
 
+def test_the_peer_methods_run_in_a_comparison_paired_with_bc_and_iql_ca(tmp_path, dataset):
+    """methods=bc,iql_ca,fisor,dwbc: FISOR-style and DWBC get table rows, published actors, and paired
+    differences against BC and against IQL-CA (issue 16's rows)."""
+    assert compare.main(micro(tmp_path, dataset, "select=final", "methods=bc,iql_ca,fisor,dwbc")) == 0
+    out = tmp_path / "res"
+    assert [r["method"] for r in csv.DictReader(open(out / "table.csv"))][::3] == ["BC", "IQL-CA", "FISOR-style",
+                                                                                  "DWBC"]
+    assert {p.name for p in (out / "actors").glob("*.pt")} == {"bc_seed0.pt", "iql_ca_seed0.pt", "fisor_seed0.pt",
+                                                                "dwbc_seed0.pt"}
+    paired = list(csv.DictReader(open(out / "paired.csv")))
+    assert sorted({(r["method"], r["baseline"]) for r in paired}) == [
+        ("DWBC", "BC"), ("DWBC", "IQL-CA"), ("FISOR-style", "BC"), ("FISOR-style", "IQL-CA"), ("IQL-CA", "BC")]
+    assert len(paired) == 5 * 2 * 4  # pairs x (SR, CR) x (3 rooms + Overall)
+
+
 def test_a_sitting_stopped_before_its_tables_leaves_the_last_tables_settings(tmp_path, dataset, monkeypatch):
     """config.yaml / command.txt describe the tables beside them: a later sitting that stops while
     training (a session ending) must not replace them with its own command."""
