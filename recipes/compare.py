@@ -166,8 +166,11 @@ def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
     text = "\n\n".join(x for x in (
         f"# Comparison `{cfg['name']}`", f"Budget `{cfg['budget']}`: dataset {meta.get('counts')} rows "
         f"({dataset}), {cfg['train']['steps']} updates, seeds {cfg['seeds']}, {shape}; {sel_line}. "
-        f"Wall time {timings['total_s']:.0f} s (data {timings['data_s']:.0f}, train {timings['train_s']:.0f}, "
-        f"selection {timings['select_s']:.0f}, evaluation {timings['eval_s']:.0f}).",
+        f"Wall time of this sitting {timings['total_s']:.0f} s (data {timings['data_s']:.0f}, train "
+        f"{timings['train_s']:.0f}, selection {timings['select_s']:.0f}, evaluation {timings['eval_s']:.0f}); "
+        f"of all {len(sittings)} sitting(s) that finished with these settings (`summary.json`, `sittings`): "
+        + ", ".join(f"{k} {sum(x['timings'].get(f'{k}_s', 0) for x in sittings):.0f}"
+                    for k in ("data", "train", "select", "eval")) + " s.",
         report.rooms_line(rooms, ROOT), md["ours"], md["both"] + "\n\n" + md["paper_note"], md["per_model"], md["ci"],
         md["paired"],
         bc_line,
