@@ -134,7 +134,6 @@ def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
     rooms = list(next(iter(evals.values()))[0].episodes)  # room names (the config may hold paths)
     e = cfg["eval"]
     shape = f"{len(cfg['seeds'])} seed(s) x {e['trials']} trials x {e['tasks']} tasks per room"
-    _write_settings(folder, cfg, argv)
     ours, md = report.write_tables(folder, evals, rooms, name=cfg["name"], shape=shape, n_boot=int(cfg["n_boot"]),
                                    paper_path=PAPER_TABLE, seeds=cfg["seeds"])
     fig = save_figure(folder, cfg, evals)
@@ -142,6 +141,7 @@ def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
     demo_sr = meta.get("stats", {}).get("demonstrator_success_rate")
     bc_check = report.bc_check(ours, demo_sr) if "bc" in evals else None
     (folder / "episodes.json").write_text(json.dumps(report.episodes_json(evals, cfg["seeds"], rooms)))
+    _write_settings(folder, cfg, argv)  # with the tables (actors/ holds per-run records, each its fingerprint)
     timings["total_s"] = round(time.time() - t_start, 1)
     sittings = [x for x in _previous_sittings(folder) if x.get("fingerprint") == publish.digest(fp)] + [{
         "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "fingerprint": publish.digest(fp),
@@ -168,7 +168,8 @@ def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
         f"({dataset}), {cfg['train']['steps']} updates, seeds {cfg['seeds']}, {shape}; {sel_line}. "
         f"Wall time of this sitting {timings['total_s']:.0f} s (data {timings['data_s']:.0f}, train "
         f"{timings['train_s']:.0f}, selection {timings['select_s']:.0f}, evaluation {timings['eval_s']:.0f}); "
-        f"of all {len(sittings)} sitting(s) that finished with these settings (`summary.json`, `sittings`): "
+        f"of all {len(sittings)} sitting(s) that finished with this dataset, training and selection, whatever "
+        f"their methods (`summary.json`, `sittings`): "
         + ", ".join(f"{k} {sum(x['timings'].get(f'{k}_s', 0) for x in sittings):.0f}"
                     for k in ("data", "train", "select", "eval")) + " s.",
         report.rooms_line(rooms, ROOT), md["ours"], md["both"] + "\n\n" + md["paper_note"], md["per_model"], md["ci"],

@@ -21,8 +21,8 @@ of rows: the mean risk on crash rows (cost 1), on the rows just before them, and
 random generators).  **Resume**: rerun the same command after a kill, or with more ``steps``; training
 continues from ``checkpoint.pt`` and ends bit-identical to an uninterrupted run (the log's rows from the
 checkpoint on are rewritten; the checkpoint step's own row, written again, shows 0 updates/s).  Settings
-other than ``steps``, ``threads`` and ``out`` must match the checkpoint's, else the run is refused in one
-line.
+other than ``steps`` and ``out``, and the dataset's rows (:func:`fanav_trl.publish.dataset_fingerprint`),
+must match the checkpoint's, else the run is refused in one line and nothing in ``out`` changes.
 """
 
 from __future__ import annotations
@@ -58,6 +58,7 @@ from fanav_trl.learn.risk import (  # noqa: E402
     save_risk_critic,
     with_next_action,
 )
+from fanav_trl.publish import dataset_fingerprint  # noqa: E402
 
 
 @dataclass
@@ -120,7 +121,8 @@ def split_holdout(td: TensorDict, n: int) -> tuple[TensorDict, TensorDict]:
 
 CHECKPOINT = "checkpoint.pt"
 CKPT_FORMAT = "fanav_trl.risk_critic_checkpoint/1"
-RUNTIME = ("steps", "threads", "out")  # may differ on resume (save_every may not: a snapshot draws random numbers)
+RUNTIME = ("steps", "out")  # may differ on resume (not save_every: a snapshot draws random numbers; not
+# threads: a matmul's reduction order may follow the thread count)
 
 
 def identity(cfg: Config) -> dict:
@@ -128,14 +130,18 @@ def identity(cfg: Config) -> dict:
     return {k: v for k, v in asdict(cfg).items() if k not in RUNTIME}
 
 
-def read_checkpoint(out: Path, cfg: Config) -> dict | None:
-    """``out/checkpoint.pt`` if there is one, checked against ``cfg``; None for a fresh run."""
+def read_checkpoint(out: Path, cfg: Config, rows: str) -> dict | None:
+    """``out/checkpoint.pt`` if there is one, checked against ``cfg`` and the dataset's ``rows``
+    fingerprint; None for a fresh run."""
     path = out / CHECKPOINT
     if not path.is_file():
         return None
     ck = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
         raise SystemExit(f"risk_critic.py: {path} is not a risk-critic checkpoint; move it away or use another out=")
+    if ck.get("rows") != rows:
+        raise SystemExit(f"risk_critic.py: {out} was trained on other rows than {cfg.dataset} holds now "
+                         f"(fingerprint {str(ck.get('rows'))[:12]} there, {rows[:12]} here); give another out=")
     diff = {k: (ck["identity"].get(k), v) for k, v in identity(cfg).items() if ck["identity"].get(k) != v}
     if diff:
         raise SystemExit(f"risk_critic.py: {out} holds a run with other settings "
@@ -183,14 +189,15 @@ def main(argv: list[str] | None = None) -> dict:
                           conservative_weight=cfg.conservative_weight, num_sampled_actions=cfg.num_sampled_actions)
     updater = SoftUpdate(loss, tau=cfg.tau)
     opt = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
-    (out / "config.json").write_text(json.dumps({**asdict(cfg), "action_low": low, "action_high": high,
-                                                 "rows": {"exp": n_exp, "col": n_col, "holdout": hold.shape[0]},
-                                                 "obs_dim": obs_dim}, indent=1) + "\n")
     meta = {"dataset": cfg.dataset, "config": asdict(cfg)}
     head = ["step", "loss_risk", "loss_conservative", "risk_mean", "risk_target_mean", "hold_crash_risk",
             "hold_before_crash_risk", "hold_exp_risk", "updates_per_s"]
     start, kept = 0, []
-    ck = read_checkpoint(out, cfg)
+    rows = dataset_fingerprint(cfg.dataset)
+    ck = read_checkpoint(out, cfg, rows)  # refused before anything in `out` is written
+    (out / "config.json").write_text(json.dumps({**asdict(cfg), "action_low": low, "action_high": high,
+                                                 "rows": {"exp": n_exp, "col": n_col, "holdout": hold.shape[0]},
+                                                 "obs_dim": obs_dim}, indent=1) + "\n")
     if ck is not None:  # resume: every state the next update reads (the step's own `after` is done again)
         loss.load_state_dict(ck["loss"])
         opt.load_state_dict(ck["optimizer"])
@@ -200,9 +207,13 @@ def main(argv: list[str] | None = None) -> dict:
         with open(out / "log.csv", newline="") as f:
             kept = [r for r in list(csv.reader(f))[1:] if int(r[0]) < start]
         print(f"[risk_critic] resuming {out} from step {start}")
-    log_f = open(out / "log.csv", "w", newline="")
+    def rows_so_far(tmp):
+        with open(tmp, "w", newline="") as f:
+            csv.writer(f).writerows([head, *kept])
+
+    atomic_write(out / "log.csv", rows_so_far)  # a kill now keeps the rows up to the checkpoint
+    log_f = open(out / "log.csv", "a", newline="")
     log = csv.writer(log_f)
-    log.writerows([head, *kept])
     n_col_batch = None if cfg.col_share < 0 else int(round(cfg.col_share * cfg.batch_size))
 
     # ---- the loop: one update, then `after` (the log row, the snapshot, the checkpoint)
@@ -227,7 +238,8 @@ def main(argv: list[str] | None = None) -> dict:
         if step % cfg.save_every == 0 and step != cfg.steps:
             save_risk_critic(loss, out / f"risk_critic_{step}.pt", metadata={**meta, "step": step})
         if step % cfg.save_every == 0 or step == cfg.steps:
-            state = {"format": CKPT_FORMAT, "step": step, "identity": identity(cfg), "loss": loss.state_dict(),
+            state = {"format": CKPT_FORMAT, "step": step, "identity": identity(cfg), "rows": rows,
+                     "loss": loss.state_dict(),
                      "optimizer": opt.state_dict(), "torch_rng": rng[0], "generator": rng[1], "res": res}
             atomic_write(out / CHECKPOINT, lambda tmp: torch.save(state, tmp))
 

@@ -17,8 +17,8 @@ from fanav_trl.learn.models import make_actor, save_actor
 from fanav_trl.protocol import validation_kwargs
 
 budget = load_script("recipes/budget_curve.py", "budget_curve_recipe")
-COMP = {"name": "x", "select": "validation", "select_rooms": ["SEnv1"], "select_tasks": 4, "select_every": 10,
-        "robot": "turtlebot", "eval": {"max_steps": 15}, "dataset": "unused"}
+COMP = {"name": "x", "seeds": [0, 1], "select": "validation", "select_rooms": ["SEnv1"], "select_tasks": 4,
+        "select_every": 10, "robot": "turtlebot", "eval": {"max_steps": 15}, "dataset": "unused"}
 KW = validation_kwargs(COMP, ["SEnv1"], 4)
 # successes on the 4 validation tasks per (method, seed, step); every other episode a collision
 WINS = {("bc", 0, 10): [1, 1, 0, 0], ("bc", 1, 10): [1, 0, 0, 0], ("bc", 0, 20): [1, 1, 1, 0],
@@ -71,6 +71,14 @@ def test_steps_missing_for_a_seed_are_left_out(comparison):
     assert [(r["method"], r["step"]) for r in rows] == [("BC", 10), ("BC", 20), ("IQL-CA", 10)]
 
 
+def test_select_every_zero_scores_every_snapshot_and_seeds_come_from_the_comparison(comparison):
+    (comparison / "res" / "config.yaml").write_text(yaml.safe_dump({**COMP, "select_every": 0, "seeds": [0]}))
+    rows = budget.main(_args(comparison))
+    assert [(r["method"], r["step"], r["seeds"]) for r in rows] == [
+        ("BC", 10, 1), ("BC", 20, 1), ("IQL-CA", 10, 1), ("IQL-CA", 15, 1), ("IQL-CA", 20, 1)]
+    assert rows[3]["SR"] == 0.0 and rows[2]["SR"] == 100.0  # seed 0 only: (iql_ca, 0, 15) and (iql_ca, 0, 10)
+
+
 def test_a_missing_cache_is_refused_unless_evaluation_is_allowed(comparison):
     snap = comparison / "runs" / "bc" / "seed_1" / "actors" / "actor_00000020.pt"
     cache_file(snap, **KW).unlink()
@@ -90,7 +98,7 @@ def test_bad_input_one_line(comparison, tmp_path_factory):
         budget.main(_args(comparison, "methods=bc,sac"))
     with pytest.raises(SystemExit, match="against='iql_so' is not among"):
         budget.main(_args(comparison, "methods=bc,iql_ca", "against=iql_so"))
-    with pytest.raises(SystemExit, match="no iql_so/seed_<s> folder"):
+    with pytest.raises(SystemExit, match="no iql_so/seed_<s>/actors snapshot"):
         budget.main(_args(comparison, "methods=bc,iql_so"))
     (comparison / "res" / "config.yaml").write_text(yaml.safe_dump({**COMP, "select": "final"}))
     with pytest.raises(SystemExit, match="only select=validation"):

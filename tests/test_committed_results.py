@@ -8,6 +8,7 @@ holds the reversed BC - IQL-SO rows besides; every row it shares with the rebuil
 from __future__ import annotations
 
 import json
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -22,7 +23,9 @@ from fanav_trl.learn.methods import METHODS
 
 ROOT = Path(__file__).resolve().parents[1]
 compare = load_script("recipes/compare.py", "compare_for_committed_results")
-FOLDERS = sorted(p.parent for p in (ROOT / "results").glob("*/episodes.json"))
+FOLDERS = sorted((ROOT / p).parent for p in subprocess.run(  # tracked only: a local, stale results/demo is not
+    ["git", "ls-files", "results/*/episodes.json"], cwd=ROOT, capture_output=True, text=True, check=True
+).stdout.split())
 TABLES = ("table.csv", "table_per_model.csv", "table_ci.csv", "paired.csv", "table_with_paper.csv")
 
 

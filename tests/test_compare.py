@@ -304,7 +304,7 @@ def test_presets_load(budget):
         assert (cfg["select"], cfg["select_every"]) == ("final", 0)
 
 
-def test_the_full_preset_collects_with_the_committed_datasets_settings(tmp_path):
+def test_the_full_preset_collects_with_the_committed_datasets_settings(tmp_path, monkeypatch):
     """budget=full without dataset= collects as results/datasets/SEnv1_200k_rl/command.txt did: every
     collection setting its metadata records is the section's (after the calibration file's noise)."""
     from dataclasses import asdict
@@ -312,6 +312,7 @@ def test_the_full_preset_collects_with_the_committed_datasets_settings(tmp_path)
     from fanav_trl.collect import CollectConfig
     from fanav_trl.noise_calibration import load_calibration
 
+    monkeypatch.chdir(ROOT)  # the preset's paths are relative to the repository, as recipes run
     cfg = compare.load_config(["budget=full"])
     c = cfg["collect"]
     mine = CollectConfig(out=str(tmp_path / "x"), robot=cfg["robot"], **{**c, "noise_std": tuple(c["noise_std"])})

@@ -238,7 +238,11 @@ def test_risk_critic_recipe_resumes_bit_identically(tmp_path, risk_dataset, monk
         assert nets(out).keys() == nets("straight").keys()
         assert all(torch.equal(nets(out)[k], v) for k, v in nets("straight").items()), out
         assert log(out) == log("straight") and len(log(out)) == 1 + 4, out
+    before = {p.name: p.read_bytes() for p in (tmp_path / "extended").iterdir()}
     with pytest.raises(SystemExit, match=r"other settings \(lr: 0.0003 there, 0.001 here\)"):
         run("extended", "steps=60", "save_every=10", "lr=0.001")
     with pytest.raises(SystemExit, match="already at step 40 > steps=30"):
         run("extended", "steps=30", "save_every=10")
+    with pytest.raises(SystemExit, match=r"other settings \(threads: 1 there, 2 here\)"):
+        run("extended", "steps=60", "save_every=10", "threads=2")
+    assert {p.name: p.read_bytes() for p in (tmp_path / "extended").iterdir()} == before  # refused: untouched
