@@ -19,7 +19,9 @@ Every setting is a field of :class:`Config` (``key=value``, :func:`fanav_trl.con
   :class:`~fanav_trl.evaluate.Evaluator` settings through :func:`fanav_trl.evaluate.evaluate_cached`: a
   comparison's cache beside the actor is read, not recomputed).
 * Paired per task (seed i shielded against seed i alone, the same trials and tasks), 95% bootstrap over
-  seeds then tasks (:func:`fanav_trl.stats.paired_difference`).
+  seeds then tasks (:func:`fanav_trl.stats.paired_difference`); and each shielded method against the
+  published ``against`` method alone (default BC; its seeds must be the same), so that e.g. IQL-CA +
+  shield is compared with BC too.
 * The shielded policy runs room by room (:func:`fanav_trl.launch.merge_rooms` joins the rooms, as the
   Ray launcher does), so the shield's intervention rate (% of robot-steps whose action it replaced) is
   counted per room.
@@ -68,6 +70,7 @@ class Config:
     n_boot: int = 4000
     out: str = "results/shield/trials"
     threads: int = 2
+    against: str = "bc"  # each shielded method is also paired with this published method alone ("" = none)
 
 
 def chosen_eps(path: str) -> float:
@@ -107,6 +110,10 @@ def main(argv: list[str] | None = None) -> dict:
     eps = chosen_eps(cfg.selected)
     torch.set_num_threads(cfg.threads)
     files = actor_files(Path(cfg.results), cfg.methods)
+    base_files = actor_files(Path(cfg.results), [cfg.against])[cfg.against] if cfg.against else None
+    if base_files is not None and any([s for s, _ in base_files] != [s for s, _ in per] for per in files.values()):
+        raise SystemExit(f"against={cfg.against}: its published seeds {[s for s, _ in base_files]} are not those of "
+                         f"{ {m: [s for s, _ in per] for m, per in files.items()} }; pairing needs the same seeds")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps({**asdict(cfg), "eps": eps}, indent=1) + "\n")
@@ -163,7 +170,16 @@ def main(argv: list[str] | None = None) -> dict:
                    100.0 * diff[f"{r} CR"][0] / table[name][f"{r} CR"][0]) for r in [*cfg.rooms, "Overall"]}
         by_room = ({r: float(np.mean([c[r]["rate"] for c in room_rates_])) for r in cfg.rooms}
                    if all(room_rates_) else None)
+        vs_base = {}
+        if base_files is not None and m != cfg.against:  # the shielded method against the baseline alone
+            base = evaluate_cached([p for _, p in base_files], **kwargs)
+            for metric, key in (("SR", "success"), ("CR", "collision")):
+                a = {r: outcome_stack(shielded, r, key).reshape(len(per), -1) for r in cfg.rooms}
+                b = {r: outcome_stack(base, r, key).reshape(len(per), -1) for r in cfg.rooms}
+                vs_base.update({f"{r} {metric}": paired_difference(a[r], b[r], n_boot=cfg.n_boot) for r in cfg.rooms})
+                vs_base[f"Overall {metric}"] = overall_paired_difference(a, b, n_boot=cfg.n_boot)
         rows[m] = {"eps": eps, "seeds": [s for s, _ in per], "rates": table, "paired": diff,
+                   "paired_against": {METHODS[cfg.against].display: vs_base} if vs_base else {},
                    "relative_cr_change_pct": rel, "intervention_rate_pct": rates,
                    "intervention_rate_pct_by_room": by_room}
         cols = [f"{r} {mt}" for r in [*cfg.rooms, "Overall"] for mt in ("SR", "CR")]
@@ -174,6 +190,9 @@ def main(argv: list[str] | None = None) -> dict:
             md.append(f"| {label} | " + " | ".join("{:.1f} [{:.1f}, {:.1f}]".format(*t[c]) for c in cols) + " |")
         md.append("| shield - alone (paired, pp) | " + " | ".join("{:+.1f} [{:+.1f}, {:+.1f}]".format(*diff[c])
                                                                    for c in cols) + " |")
+        if vs_base:
+            md.append(f"| {name} + shield - {METHODS[cfg.against].display} alone (paired, pp) | " + " | ".join(
+                "{:+.1f} [{:+.1f}, {:+.1f}]".format(*vs_base[c]) for c in cols) + " |")
         md += ["", "Relative change of CR (shield - alone) / alone: " + ", ".join(
             f"{r} {v:+.0f} %" if v is not None else f"{r} n/a (no collision alone)" for r, v in rel.items()),
             f"Intervention rate per seed (% of robot-steps): {', '.join(f'{x:.2f}' for x in rates)} "

@@ -252,17 +252,19 @@ def test_shield_validation_recipe_smoke(tmp_path):
         sv.main([*argv[:-1], "eps=[1.5]", f"out={tmp_path / 'bad'}"])
 
 
-def _published(tmp_path):
-    """A results folder with two published BC actors (as recipes/compare.py leaves it) and a risk critic."""
+def _published(tmp_path, methods=("bc",)):
+    """A results folder with two published actors per method (as recipes/compare.py leaves it) and a risk critic."""
     from fanav_trl.learn.models import save_actor
     from fanav_trl.learn.risk import save_risk_critic
 
     actors = tmp_path / "res" / "actors"
     actors.mkdir(parents=True)
     torch.manual_seed(0)
-    for s in (0, 1):
-        save_actor(make_actor(40, LOW, HIGH, hidden=(16,)), actors / f"bc_seed{s}.pt")
-    (actors / "selection.json").write_text(json.dumps({f"bc_seed{s}.pt": {"method": "bc", "seed": s} for s in (0, 1)}))
+    for m in methods:
+        for s in (0, 1):
+            save_actor(make_actor(40, LOW, HIGH, hidden=(16,)), actors / f"{m}_seed{s}.pt")
+    (actors / "selection.json").write_text(json.dumps({f"{m}_seed{s}.pt": {"method": m, "seed": s}
+                                                       for m in methods for s in (0, 1)}))
     save_risk_critic(RiskCritic([make_risk_network(40, 2, (16,))], obs_dim=40), tmp_path / "risk.pt")
     return tmp_path / "res", tmp_path / "risk.pt"
 
@@ -309,3 +311,31 @@ def test_shield_trials_counts_interventions_room_by_room(tmp_path):
     assert rows["intervention_rate_pct"] == [100.0, 100.0]
     saved = json.loads((tmp_path / "out" / "bc_seed0.json").read_text())
     assert set(saved["per_room"]) == {"SEnv1", "SEnv3"} and saved["per_room"]["SEnv1"]["steps"] > 0
+
+
+def test_shield_trials_pairs_a_shielded_method_with_bc_alone_too(tmp_path):
+    """methods=iql_ca: IQL-CA + shield against IQL-CA alone and against BC alone, seed by seed; with
+    against= the second pairing is gone, and a baseline of other seeds is refused."""
+    from conftest import load_script
+
+    st = load_script("recipes/shield_trials.py", "shield_trials_against")
+    res, risk = _published(tmp_path, ("bc", "iql_ca"))
+    sel = tmp_path / "selected.json"
+    sel.write_text(json.dumps({"risk": {"label": "risk_eps0.01"}}))  # every action replaced
+    argv = [f"results={res}", f"risk={risk}", f"selected={sel}", "rooms=SEnv1", "trials=1", "tasks=4",
+            "max_steps=20", "n_boot=50", f"out={tmp_path / 'out'}", "methods=iql_ca"]
+    rows = st.main(argv)["iql_ca"]
+    vs = rows["paired_against"]["BC"]
+    alone = st.main([*argv[:-1], "methods=bc", f"out={tmp_path / 'out_bc'}"])["bc"]
+    for metric in ("SR", "CR"):  # the paired mean is the difference of the two rates, room by room
+        assert vs[f"SEnv1 {metric}"][0] == pytest.approx(
+            rows["rates"]["IQL-CA + shield"][f"SEnv1 {metric}"][0] - alone["rates"]["BC"][f"SEnv1 {metric}"][0])
+    assert alone["paired_against"] == {}  # BC is not paired with itself
+    table = (tmp_path / "out" / "table.md").read_text()
+    assert "| IQL-CA + shield - BC alone (paired, pp) |" in table
+    assert st.main([*argv, "against="])["iql_ca"]["paired_against"] == {}
+    selection = json.loads((res / "actors" / "selection.json").read_text())
+    selection["bc_seed1.pt"]["seed"] = 7
+    (res / "actors" / "selection.json").write_text(json.dumps(selection))
+    with pytest.raises(SystemExit, match=r"against=bc: its published seeds \[0, 7\] are not those of"):
+        st.main(argv)
