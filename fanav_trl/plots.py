@@ -254,15 +254,20 @@ def save_tradeoff_figure(path: str | os.PathLike, points: dict, rooms: Sequence[
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("success rate SR [%]")
     axes[0][-1].legend(fontsize=8, loc="lower left")
+    return _save(fig, path, title, dpi)
+
+
+__all__ += ["save_budget_figure"]
+
+
+def _save(fig, path: Path, title: str, dpi: int) -> Path:
+    """Title (if any), tight layout, write ``path``, close: the end of every multi-panel figure here."""
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
-
-
-__all__ += ["save_budget_figure"]
 
 
 def save_budget_figure(path: str | os.PathLike, rows: Sequence[dict], *, title: str = "", dpi: int = 120) -> Path:
@@ -288,9 +293,4 @@ def save_budget_figure(path: str | os.PathLike, rows: Sequence[dict], *, title: 
         ax.set_ylabel(f"validation {metric} [%]")
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=8)
-    if title:
-        fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
-    return path
+    return _save(fig, path, title, dpi)
