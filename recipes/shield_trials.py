@@ -120,6 +120,17 @@ def main(argv: list[str] | None = None) -> dict:
     kwargs = dict(scenarios=list(cfg.rooms), trials=cfg.trials, tasks=cfg.tasks, split="trials", robot=cfg.robot,
                   max_steps=cfg.max_steps or None)  # as fanav_trl.protocol.eval_kwargs: the comparison's cache hits
     risk = load_risk_critic(cfg.risk)
+    base = evaluate_cached([p for _, p in base_files], **kwargs) if base_files is not None else None
+
+    def paired(a_results, b_results) -> dict:
+        """``"<room> SR|CR"`` and ``"Overall ..."`` -> paired difference of a - b, seed i with seed i."""
+        out = {}
+        for metric, key in (("SR", "success"), ("CR", "collision")):
+            a = {r: outcome_stack(a_results, r, key).reshape(len(a_results), -1) for r in cfg.rooms}
+            b = {r: outcome_stack(b_results, r, key).reshape(len(b_results), -1) for r in cfg.rooms}
+            out.update({f"{r} {metric}": paired_difference(a[r], b[r], n_boot=cfg.n_boot) for r in cfg.rooms})
+            out[f"Overall {metric}"] = overall_paired_difference(a, b, n_boot=cfg.n_boot)
+        return out
     rows, md = {}, []
     for m, per in files.items():
         alone = evaluate_cached([p for _, p in per], **kwargs)
@@ -160,24 +171,12 @@ def main(argv: list[str] | None = None) -> dict:
                 table[label].update({f"{r} {metric}": rate_interval(stacks[r], n_boot=cfg.n_boot)
                                      for r in cfg.rooms})
                 table[label][f"Overall {metric}"] = overall_rate_interval(stacks, n_boot=cfg.n_boot)
-        diff = {}
-        for metric, key in (("SR", "success"), ("CR", "collision")):
-            a = {r: outcome_stack(shielded, r, key).reshape(len(per), -1) for r in cfg.rooms}
-            b = {r: outcome_stack(alone, r, key).reshape(len(per), -1) for r in cfg.rooms}
-            diff.update({f"{r} {metric}": paired_difference(a[r], b[r], n_boot=cfg.n_boot) for r in cfg.rooms})
-            diff[f"Overall {metric}"] = overall_paired_difference(a, b, n_boot=cfg.n_boot)
+        diff = paired(shielded, alone)
         rel = {r: (None if table[name][f"{r} CR"][0] == 0 else
                    100.0 * diff[f"{r} CR"][0] / table[name][f"{r} CR"][0]) for r in [*cfg.rooms, "Overall"]}
         by_room = ({r: float(np.mean([c[r]["rate"] for c in room_rates_])) for r in cfg.rooms}
                    if all(room_rates_) else None)
-        vs_base = {}
-        if base_files is not None and m != cfg.against:  # the shielded method against the baseline alone
-            base = evaluate_cached([p for _, p in base_files], **kwargs)
-            for metric, key in (("SR", "success"), ("CR", "collision")):
-                a = {r: outcome_stack(shielded, r, key).reshape(len(per), -1) for r in cfg.rooms}
-                b = {r: outcome_stack(base, r, key).reshape(len(per), -1) for r in cfg.rooms}
-                vs_base.update({f"{r} {metric}": paired_difference(a[r], b[r], n_boot=cfg.n_boot) for r in cfg.rooms})
-                vs_base[f"Overall {metric}"] = overall_paired_difference(a, b, n_boot=cfg.n_boot)
+        vs_base = paired(shielded, base) if base is not None and m != cfg.against else {}  # against BC alone
         rows[m] = {"eps": eps, "seeds": [s for s, _ in per], "rates": table, "paired": diff,
                    "paired_against": {METHODS[cfg.against].display: vs_base} if vs_base else {},
                    "relative_cr_change_pct": rel, "intervention_rate_pct": rates,
