@@ -13,7 +13,6 @@ demonstrator:
 - runs/demonstrator/demonstrator.pt
 methods:
 - bc
-- iql_so
 - iql_ca
 seeds:
 - 0
