@@ -22,12 +22,16 @@ evaluation trials stay untouched.
 2. **Ranking.**  From the actor's own validation rollouts, up to ``rank_states`` states per room with an
    obstacle within ``near`` x 5 m (:func:`fanav_trl.diagnostics.near_obstacle`); at each, the actor's
    action and the shield's K candidates are each applied once and the actor then drives for
-   ``rank_horizon`` steps, in one batched :class:`~fanav_trl.sim.env.NavSim` (robot i of state s and
-   candidate c starts at that state's pose, velocity and goal): ground truth = it collided.  Per scorer:
+   ``rank_horizon`` steps (:func:`fanav_trl.diagnostics.ranking.branch_crashes`: batched
+   :class:`~fanav_trl.sim.env.NavSim` s, robot (s, c) starts at state s's pose, velocity and goal): ground
+   truth = it collided.  Per scorer and room, and over every room's states pooled (``Overall``):
    ``pair_auc`` (within a state whose candidates' outcomes differ, the share of (crashing, safe) pairs
    it scores the crashing one riskier, ties half; mean over such states), ``top1_safe`` (the share of those
    states where its lowest-score candidate is safe) next to ``random_safe`` (the mean share of safe
-   candidates: a random pick) and ``actor_safe`` (the actor's own action).
+   candidates: a random pick) and ``actor_safe`` (the actor's own action).  With both scorers,
+   ``risk_minus_iql``: the paired difference of both metrics over the same mixed states with a 95%
+   bootstrap interval (states resampled within each room).  Only mixed states inform the check, a few
+   percent of near-obstacle states for a good actor: ``rank_states`` of 1000+ per room gives dozens.
 
 Output in ``out``: ``<label>.json`` / ``<label>_rates.csv`` per evaluation (the evaluator's per-episode
 outcomes, for paired differences), ``<label>_shield.json`` (intervention counts), ``rates.json``,
@@ -52,6 +56,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fanav_trl.config import parse_config  # noqa: E402
 from fanav_trl.diagnostics import load_run, near_obstacle  # noqa: E402
+from fanav_trl.diagnostics.ranking import (  # noqa: E402
+    branch_crashes,
+    paired_ranking_difference,
+    ranking_metrics,
+    state_ranking,
+)
 from fanav_trl.evaluate import Evaluator, load_policy  # noqa: E402
 from fanav_trl.files import atomic_write  # noqa: E402
 from fanav_trl.keys import ACTION, OBSERVATION  # noqa: E402
@@ -63,7 +73,6 @@ from fanav_trl.shield import (  # noqa: E402
     PolicyCandidates,
     SafetyShield,
 )
-from fanav_trl.sim.env import NavSim  # noqa: E402
 
 
 @dataclass
@@ -115,46 +124,6 @@ def rates_row(res, counted, room):
 def deterministic(actor, obs: torch.Tensor) -> torch.Tensor:
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         return actor(TensorDict({OBSERVATION: obs}, [obs.shape[0]])).get(ACTION)
-
-
-@torch.no_grad()
-def branch_crashes(actor, room: str, cfg: Config, states: dict, actions: torch.Tensor) -> torch.Tensor:
-    """Bool ``[S, C]``: robot (s, c) started at state s, applied ``actions[s, c]`` once, then the actor drove
-    ``rank_horizon`` steps: did it collide before its episode ended?  One batched NavSim of S x C robots."""
-    s, c = actions.shape[:2]
-    sim = NavSim(room, cfg.robot, num_envs=s * c, seed=cfg.seed, lidar_bins=int(states["obs"].shape[1]) - 4)
-    try:
-        rep = lambda x: np.repeat(x.numpy().astype(np.float64), c, 0)  # noqa: E731
-        sim.pose, sim.vel, sim.goal_xy = rep(states["pose"]), rep(states["vel"]), rep(states["goal_xy"])
-        sim.steps = np.zeros(s * c, dtype=np.int64)
-        out = sim.step(actions.reshape(-1, 2).numpy())
-        crash, done = out["collision"][:, 0].copy(), out["done"][:, 0].copy()
-        for _ in range(cfg.rank_horizon):
-            if done.all():
-                break
-            out = sim.step(deterministic(actor, torch.as_tensor(out["observation"])).numpy())
-            crash |= ~done & out["collision"][:, 0]
-            done |= out["done"][:, 0]
-    finally:
-        sim.close()
-    return torch.as_tensor(crash).reshape(s, c)
-
-
-def ranking_metrics(score: torch.Tensor, crash: torch.Tensor) -> dict:
-    """Within-state ranking of scores ``[S, C]`` against ground-truth crashes ``[S, C]`` (column 0: the actor's)."""
-    mixed = crash.any(1) & (~crash).any(1)
-    aucs, top1 = [], []
-    for i in torch.nonzero(mixed).reshape(-1).tolist():  # a loop over a few hundred states, not over robots
-        sc, cr = score[i], crash[i]
-        diff = sc[cr][:, None] - sc[~cr][None, :]
-        aucs.append(float((diff > 0).float().mean() + 0.5 * (diff == 0).float().mean()))
-        top1.append(not bool(cr[int(sc.argmin())]))
-    m = int(mixed.sum())
-    return {"states": int(crash.shape[0]), "mixed_states": m,
-            "pair_auc": float(np.mean(aucs)) if m else float("nan"),
-            "top1_safe": float(np.mean(top1)) if m else float("nan"),
-            "random_safe": float((~crash[mixed]).float().mean()) if m else float("nan"),
-            "actor_safe": float((~crash[mixed, 0]).float().mean()) if m else float("nan")}
 
 
 def select(rows: dict, labels: list[str], base: str) -> dict:
@@ -231,6 +200,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     # ---- 2. the candidate-ranking check
     ranking: dict[str, dict] = {}
+    per_state: dict[str, dict[str, dict]] = {}  # room -> scorer -> state_ranking()
     g = torch.Generator().manual_seed(cfg.seed)
     for room in rooms if cfg.rank_states > 0 else []:
         st = states[room]
@@ -242,21 +212,45 @@ def main(argv: list[str] | None = None) -> dict:
         st = {k: v[pick] for k, v in st.items()}
         a0 = deterministic(actor, st["obs"])
         acts = torch.cat([a0.unsqueeze(1), cands(TensorDict({OBSERVATION: st["obs"]}, [a0.shape[0]]), a0)], 1)
-        crash = branch_crashes(actor, room, cfg, st, acts)
+        crash = branch_crashes(actor, room, st, acts, horizon=cfg.rank_horizon, robot=cfg.robot, seed=cfg.seed)
         s, c = acts.shape[:2]
         flat_obs = st["obs"].unsqueeze(1).expand(s, c, st["obs"].shape[1]).reshape(s * c, -1)
-        ranking[room] = {name: ranking_metrics(sc(flat_obs, acts.reshape(-1, 2)).reshape(s, c), crash)
-                         for name, (sc, _) in scorers.items()}
+        scores = {name: sc(flat_obs, acts.reshape(-1, 2)).reshape(s, c) for name, (sc, _) in scorers.items()}
+        ranking[room] = {name: ranking_metrics(v, crash) for name, v in scores.items()}
+        per_state[room] = {name: state_ranking(v, crash) for name, v in scores.items()}
+    if per_state:  # every room's states pooled, each state counted once
+        ranking["Overall"] = {}
+        for name in scorers:
+            per = [per_state[r][name] for r in per_state]
+            mixed = torch.cat([p["mixed"] for p in per])
+            ranking["Overall"][name] = {
+                "states": int(mixed.numel()), "mixed_states": int(mixed.sum()),
+                **{m: float(torch.cat([p[m] for p in per])[mixed].mean()) if mixed.any() else float("nan")
+                   for m in ("pair_auc", "top1_safe")},
+                **{m: float(np.nansum([ranking[r][name][m] * ranking[r][name]["mixed_states"] for r in per_state])
+                            / max(int(mixed.sum()), 1)) for m in ("random_safe", "actor_safe")}}
+        if {"risk", "iql"} <= set(scorers):  # the issue's question: does the risk critic rank better than IQL's Q?
+            ranking["risk_minus_iql"] = {
+                m: dict(zip(("mean", "lo", "hi", "states"), paired_ranking_difference(
+                    [per_state[r]["risk"][m] for r in per_state], [per_state[r]["iql"][m] for r in per_state],
+                    seed=cfg.seed))) for m in ("pair_auc", "top1_safe")}
     if ranking:
         (out / "ranking.json").write_text(json.dumps(ranking, indent=1) + "\n")
         md = ["**candidate ranking on validation states near obstacles (ground truth: branched rollouts, "
               f"{cfg.rank_horizon} steps)**", "", "| room | scorer | states | mixed | pair_auc | top1_safe | "
               "random_safe | actor_safe |", "|---|---|---|---|---|---|---|---|"]
         for room, per in ranking.items():
+            if room == "risk_minus_iql":
+                continue
             for name, m in per.items():
                 if isinstance(m, dict):
                     md.append(f"| {room} | {name} | {m['states']} | {m['mixed_states']} | {m['pair_auc']:.3f} | "
                               f"{m['top1_safe']:.3f} | {m['random_safe']:.3f} | {m['actor_safe']:.3f} |")
+        if "risk_minus_iql" in ranking:
+            md += ["", "risk critic - IQL (paired over the same mixed states of every room, 95% bootstrap over "
+                   "states within each room):", ""]
+            for m, d in ranking["risk_minus_iql"].items():
+                md.append(f"* {m}: {d['mean']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}] ({d['states']} states)")
         (out / "ranking.md").write_text("\n".join(md) + "\n")
         print("\n".join(md))
     return {"rates": rows, "ranking": ranking, "selected": selected}

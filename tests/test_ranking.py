@@ -1,0 +1,101 @@
+"""The candidate-ranking check: branched-rollout ground truth on known geometry, per-state ranking metrics
+with hand-counted values, the paired difference's interval, and the recipe with both scorers."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from fanav_trl.diagnostics.ranking import branch_crashes, paired_ranking_difference, ranking_metrics, state_ranking
+from fanav_trl.learn.models import make_actor
+
+LOW, HIGH = [0.0, -math.pi / 2], [0.5, math.pi / 2]
+
+
+def _states(poses):
+    n = len(poses)
+    return {"pose": torch.tensor(poses, dtype=torch.float64), "vel": torch.zeros(n, 2, dtype=torch.float64),
+            "goal_xy": torch.tensor([[5.5, 5.5]] * n, dtype=torch.float64), "obs": torch.zeros(n, 40)}
+
+
+def test_branches_collide_where_the_geometry_says(box_room):
+    """box_room: wall x = 0, box x in [3.5, 4.5] at y = 3; the robot's disc has radius 0.2 m, one step at
+    0.5 m/s travels 0.1 m.  At x = 0.25 heading west the disc's gap to the wall is 0.05 m: driving on
+    collides, standing still does not; at x = 3.0 heading east the gap is 0.3 m: nothing collides."""
+    torch.manual_seed(0)
+    actor = make_actor(40, LOW, HIGH, hidden=(16,))
+    st = _states([[0.25, 3.0, math.pi], [3.0, 3.0, 0.0]])
+    acts = torch.tensor([[[0.5, 0.0], [0.0, 0.0], [0.4, 0.0]]] * 2, dtype=torch.float32)
+    crash = branch_crashes(actor, box_room, st, acts, horizon=0)
+    assert crash.tolist() == [[True, False, True], [False, False, False]]
+    # the same branches one state per simulator, and driven on by the actor: chunking never changes an outcome
+    long = branch_crashes(actor, box_room, st, acts, horizon=4)
+    assert branch_crashes(actor, box_room, st, acts, horizon=4, chunk=3).tolist() == long.tolist()
+    assert long[0, 0] and long[0, 2]  # a branch that collided in its first step stays collided
+    assert branch_crashes(actor, box_room, {k: v[:0] for k, v in st.items()}, acts[:0]).shape == (0, 3)
+    with pytest.raises(ValueError, match="horizon=-1 must be >= 0"):
+        branch_crashes(actor, box_room, st, acts, horizon=-1)
+
+
+def test_state_ranking_counts_pairs_by_hand():
+    score = torch.tensor([[0.9, 0.8, 0.1, 0.2], [0.3, 0.3, 0.5, 0.1], [0.1, 0.2, 0.3, 0.4]])
+    crash = torch.tensor([[True, True, False, False], [True, False, False, True], [False] * 4])
+    per = state_ranking(score, crash)
+    # state 0: (0.9, 0.8) crash vs (0.1, 0.2) safe: 4 of 4 pairs right; its best (0.1) is safe
+    # state 1: crash {0.3, 0.1}, safe {0.3, 0.5}: (0.3 vs 0.3) tie, (0.3 vs 0.5) wrong, (0.1 vs 0.3) wrong,
+    #          (0.1 vs 0.5) wrong -> 0.5 / 4; its best (0.1) crashes.  state 2: no crash, not mixed
+    assert per["mixed"].tolist() == [True, True, False]
+    assert per["pair_auc"][:2].tolist() == [1.0, 0.125] and per["pair_auc"][2].isnan()
+    assert per["top1_safe"][:2].tolist() == [1.0, 0.0] and per["top1_safe"][2].isnan()
+    m = ranking_metrics(score, crash)
+    assert m == {"states": 3, "mixed_states": 2, "pair_auc": 0.5625, "top1_safe": 0.5, "random_safe": 0.5,
+                 "actor_safe": 0.0}
+    with pytest.raises(ValueError, match=r"both be \[states, candidates\]"):
+        state_ranking(score[:, :2], crash)
+
+
+def test_paired_difference_of_a_constant_gap_is_that_gap_and_drops_undefined_states():
+    a = [torch.tensor([0.75, 1.0, float("nan")]), torch.tensor([0.5, 0.25])]
+    b = [torch.tensor([0.5, 0.75, 0.2]), torch.tensor([0.25, float("nan")])]
+    # defined in both: room 0 states 0, 1 (gap 0.25 each), room 1 state 0 (gap 0.25)
+    assert paired_ranking_difference(a, b) == (0.25, 0.25, 0.25, 3)
+    mean, lo, hi, n = paired_ranking_difference([torch.tensor([1.0, 0.0, 1.0, 0.0])], [torch.zeros(4)], n_boot=2000)
+    assert (mean, n) == (0.5, 4) and 0.0 <= lo < 0.5 < hi <= 1.0
+    assert all(np.isnan(x) for x in paired_ranking_difference([torch.tensor([float("nan")])], [torch.zeros(1)])[:3])
+    with pytest.raises(ValueError, match="same states"):
+        paired_ranking_difference([torch.zeros(2)], [torch.zeros(3)])
+
+
+def test_shield_validation_compares_the_risk_critic_with_iql(tmp_path):
+    from conftest import load_script
+
+    from fanav_trl.learn.models import save_actor
+    from fanav_trl.learn.risk import RiskCritic, make_risk_network, save_risk_critic
+    from fanav_trl.learn.training import TrainConfig, synthetic_rows, train
+
+    sv = load_script("recipes/shield_validation.py", "shield_validation")
+    torch.manual_seed(0)
+    save_actor(make_actor(40, LOW, HIGH, hidden=(16,)), tmp_path / "actor.pt")
+    save_risk_critic(RiskCritic([make_risk_network(40, 2, (16,))], obs_dim=40), tmp_path / "risk.pt")
+    rows = {o: synthetic_rows(n, o, obs_dim=40, seed=i, first_episode=1000 * i) for i, (o, n) in
+            enumerate([("exp", 40), ("col", 10)])}
+    train(TrainConfig(method="iql_ca", run_dir=str(tmp_path / "ca"), steps=10, ratio=0.2, hidden=(16, 16),
+                      batch_size=16, progress=False, steps_per_epoch=10, checkpoint_every=1, log_every=10), rows)
+    res = sv.main([f"actor={tmp_path / 'actor.pt'}", f"risk={tmp_path / 'risk.pt'}", f"iql_run={tmp_path / 'ca'}",
+                   "rooms=SEnv3", "tasks=2", "max_steps=20", "eps=[]", "iql_eps=[]", "rank_states=6",
+                   "rank_horizon=3", "near=1.0", f"out={tmp_path / 'out'}"])
+    assert set(res["rates"]) == {"actor"}
+    room, pooled = res["ranking"]["SEnv3"], res["ranking"]["Overall"]
+    assert set(room) == set(pooled) == {"risk", "iql"}
+    for name in ("risk", "iql"):
+        assert room[name]["states"] == pooled[name]["states"] == 6  # near=1.0: every state is "near"
+        assert pooled[name]["mixed_states"] == room[name]["mixed_states"] <= 6
+    diff = res["ranking"]["risk_minus_iql"]
+    assert set(diff) == {"pair_auc", "top1_safe"} and diff["pair_auc"]["states"] == room["risk"]["mixed_states"]
+    assert json.loads((tmp_path / "out" / "ranking.json").read_text())["risk_minus_iql"]["top1_safe"]["states"] \
+        == diff["top1_safe"]["states"]
+    assert "risk critic - IQL" in (tmp_path / "out" / "ranking.md").read_text()
