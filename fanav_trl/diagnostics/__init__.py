@@ -26,7 +26,10 @@ runs them on a folder of runs and writes the report), one module per link:
   poses, at sampled task states, or along a policy's rollouts on a room's validation tasks;
 * :mod:`~fanav_trl.diagnostics.valuemap` -- :func:`value_map` / :func:`save_value_maps`: V(x, y) over a
   room for a fixed goal (heading at the goal, v = w = 0), cells where the robot's disc overlaps an
-  obstacle masked, drawn side by side.
+  obstacle masked, drawn side by side;
+* :mod:`~fanav_trl.diagnostics.ranking` -- :func:`branch_crashes`: ground-truth collisions of candidate
+  actions by branched rollouts from recorded states; :func:`state_ranking` / :func:`ranking_metrics` /
+  :func:`paired_ranking_difference`: does a score (risk critic, IQL's ``V - min Q``) rank them by outcome?
 
 :mod:`~fanav_trl.diagnostics.tensors` holds what they share (float32 conversion, chunked network calls).
 Every name is importable from ``fanav_trl.diagnostics``.  Units: actions are (v [m/s], w [rad/s]);
@@ -47,6 +50,7 @@ from fanav_trl.diagnostics.advantage import (
 from fanav_trl.diagnostics.checkpoint import RunModels, checkpoint_steps, deterministic, load_run
 from fanav_trl.diagnostics.contrast import ActionContrast, action_contrast, near_obstacle, offsets
 from fanav_trl.diagnostics.distance import policy_distance, policy_distances
+from fanav_trl.diagnostics.ranking import branch_crashes, paired_ranking_difference, ranking_metrics, state_ranking
 from fanav_trl.diagnostics.states import make_sim, observations_at, rollout_states, sample_states
 from fanav_trl.diagnostics.tensors import CHUNK, Tensorish
 from fanav_trl.diagnostics.valuemap import ValueMap, save_value_maps, value_map
@@ -74,6 +78,10 @@ __all__ = [
     "value_map",
     "ValueMap",
     "save_value_maps",
+    "branch_crashes",
+    "state_ranking",
+    "ranking_metrics",
+    "paired_ranking_difference",
     "MAX_WEIGHT",
     "CHUNK",
     "Tensorish",
