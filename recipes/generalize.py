@@ -4,10 +4,12 @@ Usage::
 
     python recipes/generalize.py BC=runs/cmp/bc IQL-CA=runs/cmp/iql_ca          # label=run folder
     python recipes/generalize.py results/demonstrator/demonstrator.pt rooms=3 tasks=10 long_horizon=0
+    python recipes/generalize.py "BC=results/full/actors/bc_seed*.pt" out=results/generalize/full   # published actors
 
 Every positional argument is a policy: ``label=path`` or a path (labelled by its file or folder
-name); a path is an actor ``.pt`` or a run folder (``actor.pt`` and/or ``seed_*/actor.pt``, one
-policy per seed, as :func:`fanav_trl.evaluate.find_checkpoints` reads it).  Settings (``key=value``):
+name); a path is an actor ``.pt``, a run folder (``actor.pt`` and/or ``seed_*/actor.pt``, one
+policy per seed, as :func:`fanav_trl.evaluate.find_checkpoints` reads it) or a pattern of actor files
+(``results/full/actors/bc_seed*.pt``: one policy per file, in sorted order).  Settings (``key=value``):
 
 - ``densities=0.04,0.08,0.12`` obstacle shares of the floor; ``rooms=10`` procedural rooms per
   density; ``tasks=30`` tasks per room; ``gap=0.75`` narrowest gap (m); ``size=10`` room side (m);
@@ -24,11 +26,17 @@ room's seed and measured obstacle share), ``config.json`` and ``command.txt``.  
 resamples the policy's seeds, then the tasks within each room (rooms are the strata, as trials are
 in :func:`fanav_trl.stats.rate_interval`).  These rooms are never used for any choice (no
 checkpoint, no setting is selected on them): they are evaluation-only, like the fixed trials.
+
+Each evaluation (one policy file on one density's rooms, or on the long-horizon suite) is kept in
+``out/cache/`` under a key of the file's bytes and the evaluator's settings (rooms included,
+:func:`fanav_trl.evaluate.cache_file`), so rerunning the same command after a kill evaluates only
+what is missing, and the tables come out the same.
 """
 
 from __future__ import annotations
 
 import csv
+import glob
 import json
 import sys
 import time
@@ -39,7 +47,8 @@ import numpy as np
 import torch
 
 from fanav_trl.config import known_keys, parse_config
-from fanav_trl.evaluate import Evaluator, find_checkpoints, load_policy
+from fanav_trl.evaluate import EvalResult, Evaluator, cache_file, find_checkpoints, load_policy
+from fanav_trl.files import atomic_write
 from fanav_trl.sim.procgen import RoomSpec, generate_suite
 from fanav_trl.sim.roomstats import obstacle_share
 from fanav_trl.sim.scenario import suite_rooms
@@ -74,6 +83,12 @@ def parse(argv: list[str]) -> tuple[GeneralizeConfig, dict[str, list[Path]]]:
         label, path = (key, val) if sep else (Path(arg).stem if arg.endswith(".pt") else Path(arg).name, arg)
         if label in policies:
             raise SystemExit(f"two policies are labelled {label!r}; name them label=path")
+        if any(ch in path for ch in "*?["):
+            found = sorted(Path(p) for p in glob.glob(path) if p.endswith(".pt"))
+            if not found:
+                raise SystemExit(f"{label}: no actor .pt matches {path!r}")
+            policies[label] = found
+            continue
         try:
             policies[label] = find_checkpoints(path)
         except (FileNotFoundError, ValueError) as e:
@@ -105,15 +120,14 @@ def main(argv=None) -> int:
         per_density = {d: [] for d in suite}  # d -> per seed [rooms, tasks] outcome dicts
         lh_eps = {r: [] for r in lh}
         for p in paths:
-            actor = load_policy(p)
             for d, scs in suite.items():
-                res = Evaluator(scenarios=scs, trials=1, tasks=cfg.tasks, max_steps=steps,
-                                keep_trajectories=False)(actor)
+                res = _evaluate(p, out, scenarios=scs, trials=1, tasks=cfg.tasks, max_steps=steps,
+                                keep_trajectories=False)
                 per_density[d].append({m: np.stack([res.episodes[sc.name][m].numpy()[0] for sc in scs])
                                        for _, m in METRICS})
             if lh:
-                res = Evaluator(scenarios=lh, trials=3, tasks=cfg.lh_tasks, max_steps=steps,
-                                keep_trajectories=False)(actor)
+                res = _evaluate(p, out, scenarios=lh, trials=3, tasks=cfg.lh_tasks, max_steps=steps,
+                                keep_trajectories=False)
                 for r, sc in zip(lh, res.episodes):
                     lh_eps[r].append({m: res.episodes[sc][m].numpy() for _, m in METRICS})
         for d, seeds in per_density.items():
@@ -147,6 +161,18 @@ def main(argv=None) -> int:
                                                  "wall_s": wall}, indent=1))
     (out / "command.txt").write_text("python recipes/generalize.py " + " ".join(argv) + "\n")
     return 0
+
+
+def _evaluate(path: Path, out: Path, **evaluator_kwargs) -> EvalResult:
+    """One policy file under one Evaluator setting, read from ``out/cache/`` when it was evaluated before."""
+    cache = out / "cache" / cache_file(path, **evaluator_kwargs).name
+    if cache.is_file():
+        return EvalResult.from_json(json.loads(cache.read_text()))
+    res = Evaluator(**evaluator_kwargs)(load_policy(path))
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(res.to_json())
+    atomic_write(cache, lambda tmp: Path(tmp).write_text(text), durable=False)
+    return res
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:

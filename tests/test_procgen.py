@@ -119,6 +119,26 @@ def test_generalize_recipe_tiny(tmp_path):
     lh = list(csv.DictReader(open(out / "long_horizon.csv")))
     assert [r["room"] for r in lh] == ["SEnv2_maze", "SEnv3_doors"]
     assert (out / "curve.png").stat().st_size > 10_000
+    # rerun after the fact: every evaluation (2 densities + the long-horizon suite) comes from out/cache
+    cached = sorted((out / "cache").glob("*.json"))
+    assert len(cached) == 3
+    first = (out / "curve.csv").read_text()
+    stamps = [c.stat().st_mtime_ns for c in cached]
+    again = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert (out / "curve.csv").read_text() == first and [c.stat().st_mtime_ns for c in cached] == stamps
+    # a pattern of actor files is one policy per file; a pattern matching nothing is refused in one line
+    import shutil
+
+    for s in (0, 1):
+        shutil.copy(demo, tmp_path / f"bc_seed{s}.pt")
+    pat = subprocess.run([*cmd[:2], f"BC={tmp_path}/bc_seed*.pt", "densities=0.0", "rooms=1", "tasks=2",
+                          "long_horizon=0", "max_steps=20", f"out={tmp_path / 'pat'}"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert pat.returncode == 0, pat.stderr[-2000:]
+    assert [r["seeds"] for r in csv.DictReader(open(tmp_path / "pat" / "curve.csv"))] == ["2"]
+    none = subprocess.run([*cmd[:2], f"BC={tmp_path}/nothing*.pt"], capture_output=True, text=True, cwd=ROOT)
+    assert none.returncode != 0 and "no actor .pt matches" in none.stderr and "Traceback" not in none.stderr
     bad = subprocess.run([sys.executable, str(ROOT / "recipes" / "generalize.py"), "rooms=2"], capture_output=True,
                          text=True, cwd=ROOT)
     assert bad.returncode != 0 and "name at least one policy" in bad.stderr and "Traceback" not in bad.stderr
