@@ -21,7 +21,10 @@ policy per seed, as :func:`fanav_trl.evaluate.find_checkpoints` reads it) or a p
 - ``out=results/generalize`` output folder.
 
 Outputs: ``curve.csv`` (label, density, SR / CR / TR with 95% bootstrap intervals), ``curve.png``
-(SR and CR against density, one line per label), ``long_horizon.md`` / ``.csv``, ``rooms.json`` (each
+(SR and CR against density, one line per label), ``long_horizon.md`` / ``.csv``, ``paired.md`` /
+``.csv`` (every later policy minus the first one named, per density and long-horizon room, paired
+per task: :func:`fanav_trl.stats.paired_difference`, the rooms' tasks pooled; only between policies
+with the same number of seeds), ``rooms.json`` (each
 room's seed and measured obstacle share), ``config.json`` and ``command.txt``.  An interval
 resamples the policy's seeds, then the tasks within each room (rooms are the strata, as trials are
 in :func:`fanav_trl.stats.rate_interval`).  These rooms are never used for any choice (no
@@ -52,7 +55,7 @@ from fanav_trl.files import atomic_write
 from fanav_trl.sim.procgen import RoomSpec, generate_suite
 from fanav_trl.sim.roomstats import obstacle_share
 from fanav_trl.sim.scenario import suite_rooms
-from fanav_trl.stats import rate_interval
+from fanav_trl.stats import paired_difference, rate_interval
 
 METRICS = (("SR", "success"), ("CR", "collision"), ("TR", "timeout"))
 
@@ -115,6 +118,7 @@ def main(argv=None) -> int:
     steps = cfg.max_steps or None
     lh = suite_rooms("long_horizon") if cfg.long_horizon else []
     curve_rows, lh_rows, wall = [], [], {}
+    outcomes: dict[str, dict[str, dict[str, np.ndarray]]] = {}  # label -> suite -> metric -> [seeds, tasks]
     for label, paths in policies.items():
         t1 = time.time()
         per_density = {d: [] for d in suite}  # d -> per seed [rooms, tasks] outcome dicts
@@ -130,6 +134,10 @@ def main(argv=None) -> int:
                                 keep_trajectories=False)
                 for r, sc in zip(lh, res.episodes):
                     lh_eps[r].append({m: res.episodes[sc][m].numpy() for _, m in METRICS})
+        outcomes[label] = {f"density {d:g}": {m: np.stack([s[m].reshape(-1) for s in seeds]) for _, m in METRICS}
+                           for d, seeds in per_density.items()}
+        outcomes[label].update({r.split("/")[-1]: {m: np.stack([s[m].reshape(-1) for s in seeds]) for _, m in METRICS}
+                                for r, seeds in lh_eps.items()})
         for d, seeds in per_density.items():
             row = {"label": label, "density": d, "seeds": len(seeds)}
             for short, m in METRICS:
@@ -155,6 +163,16 @@ def main(argv=None) -> int:
             for r in lh_rows]
         (out / "long_horizon.md").write_text("Long-horizon suite (95% bootstrap intervals over seeds and tasks)\n\n"
                                             + "\n".join(lines) + "\n")
+    paired_rows = _paired_rows(outcomes)
+    if paired_rows:
+        _write_csv(out / "paired.csv", paired_rows)
+        lines = [f"Paired per task against {paired_rows[0]['against']} (the first policy named), percentage points, "
+                 "95% bootstrap over seeds (seed i with seed i) and tasks (every room's tasks pooled)", "",
+                 "| policy | suite | SR | CR |", "|---|---|---|---|"]
+        cell = lambda r, k: f"{r[k]:+.1f} [{r[k + '_lo']:+.1f}, {r[k + '_hi']:+.1f}]"  # noqa: E731
+        lines += [f"| {r['label']} - {r['against']} | {r['suite']} | {cell(r, 'SR')} | {cell(r, 'CR')} |"
+                  for r in paired_rows]
+        (out / "paired.md").write_text("\n".join(lines) + "\n")
     (out / "rooms.json").write_text(json.dumps(rooms_info, indent=1))
     (out / "config.json").write_text(json.dumps({**asdict(cfg), "policies": {k: [str(p) for p in v]
                                                                              for k, v in policies.items()},
@@ -173,6 +191,24 @@ def _evaluate(path: Path, out: Path, **evaluator_kwargs) -> EvalResult:
     text = json.dumps(res.to_json())
     atomic_write(cache, lambda tmp: Path(tmp).write_text(text), durable=False)
     return res
+
+
+def _paired_rows(outcomes: dict) -> list[dict]:
+    """Every policy after the first minus the first, per suite, on the same tasks (same seed count only)."""
+    labels = list(outcomes)
+    rows = []
+    for label in labels[1:]:
+        a, b = outcomes[label], outcomes[labels[0]]
+        for suite in a:
+            if a[suite]["success"].shape != b[suite]["success"].shape:
+                print(f"{label} and {labels[0]} differ in seeds on {suite}: not paired", flush=True)
+                continue
+            row = {"label": label, "against": labels[0], "suite": suite, "seeds": a[suite]["success"].shape[0]}
+            for short, m in METRICS[:2]:
+                mean, lo, hi = paired_difference(a[suite][m], b[suite][m])
+                row.update({short: mean, f"{short}_lo": lo, f"{short}_hi": hi})
+            rows.append(row)
+    return rows
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:

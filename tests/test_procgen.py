@@ -132,11 +132,15 @@ def test_generalize_recipe_tiny(tmp_path):
 
     for s in (0, 1):
         shutil.copy(demo, tmp_path / f"bc_seed{s}.pt")
-    pat = subprocess.run([*cmd[:2], f"BC={tmp_path}/bc_seed*.pt", "densities=0.0", "rooms=1", "tasks=2",
-                          "long_horizon=0", "max_steps=20", f"out={tmp_path / 'pat'}"],
+    pat = subprocess.run([*cmd[:2], f"BC={tmp_path}/bc_seed*.pt", f"same={tmp_path}/bc_seed*.pt", "densities=0.0",
+                          "rooms=1", "tasks=2", "long_horizon=0", "max_steps=20", f"out={tmp_path / 'pat'}"],
                          capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert pat.returncode == 0, pat.stderr[-2000:]
-    assert [r["seeds"] for r in csv.DictReader(open(tmp_path / "pat" / "curve.csv"))] == ["2"]
+    assert [r["seeds"] for r in csv.DictReader(open(tmp_path / "pat" / "curve.csv"))] == ["2", "2"]
+    # the same actors under two labels: paired per task, every difference is exactly zero
+    paired = list(csv.DictReader(open(tmp_path / "pat" / "paired.csv")))
+    assert [(r["label"], r["against"], r["suite"]) for r in paired] == [("same", "BC", "density 0")]
+    assert {float(paired[0][k]) for k in ("SR", "SR_lo", "SR_hi", "CR", "CR_lo", "CR_hi")} == {0.0}
     none = subprocess.run([*cmd[:2], f"BC={tmp_path}/nothing*.pt"], capture_output=True, text=True, cwd=ROOT)
     assert none.returncode != 0 and "no actor .pt matches" in none.stderr and "Traceback" not in none.stderr
     bad = subprocess.run([sys.executable, str(ROOT / "recipes" / "generalize.py"), "rooms=2"], capture_output=True,
