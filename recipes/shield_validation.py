@@ -94,7 +94,7 @@ class Config:
     near: float = 0.1  # an obstacle within near x 5 m: the states the ranking check uses
     out: str = "results/shield/run"
     seed: int = 0
-    threads: int = 1
+    threads: int = 1  # torch threads, and the ranking check's ray-casting threads
 
 
 def parse(argv: list[str]) -> Config:
@@ -212,7 +212,8 @@ def main(argv: list[str] | None = None) -> dict:
         st = {k: v[pick] for k, v in st.items()}
         a0 = deterministic(actor, st["obs"])
         acts = torch.cat([a0.unsqueeze(1), cands(TensorDict({OBSERVATION: st["obs"]}, [a0.shape[0]]), a0)], 1)
-        crash = branch_crashes(actor, room, st, acts, horizon=cfg.rank_horizon, robot=cfg.robot, seed=cfg.seed)
+        crash = branch_crashes(actor, room, st, acts, horizon=cfg.rank_horizon, robot=cfg.robot, seed=cfg.seed,
+                               lidar_threads=cfg.threads)
         s, c = acts.shape[:2]
         flat_obs = st["obs"].unsqueeze(1).expand(s, c, st["obs"].shape[1]).reshape(s * c, -1)
         scores = {name: sc(flat_obs, acts.reshape(-1, 2)).reshape(s, c) for name, (sc, _) in scorers.items()}

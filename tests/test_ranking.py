@@ -35,6 +35,7 @@ def test_branches_collide_where_the_geometry_says(box_room):
     # the same branches one state per simulator, and driven on by the actor: chunking never changes an outcome
     long = branch_crashes(actor, box_room, st, acts, horizon=4)
     assert branch_crashes(actor, box_room, st, acts, horizon=4, chunk=3).tolist() == long.tolist()
+    assert branch_crashes(actor, box_room, st, acts, horizon=4, lidar_threads=2).tolist() == long.tolist()
     assert long[0, 0] and long[0, 2]  # a branch that collided in its first step stays collided
     assert branch_crashes(actor, box_room, {k: v[:0] for k, v in st.items()}, acts[:0]).shape == (0, 3)
     with pytest.raises(ValueError, match="horizon=-1 must be >= 0"):

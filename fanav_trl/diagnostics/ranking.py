@@ -38,13 +38,15 @@ __all__ = ["branch_crashes", "state_ranking", "ranking_metrics", "paired_ranking
 
 @torch.no_grad()
 def branch_crashes(actor, scenario, states: Mapping[str, torch.Tensor], actions: torch.Tensor, *,
-                   horizon: int = 15, robot="turtlebot", seed: int = 0, chunk: int = 4096) -> torch.Tensor:
+                   horizon: int = 15, robot="turtlebot", seed: int = 0, chunk: int = 4096,
+                   lidar_threads: int = 1) -> torch.Tensor:
     """Bool ``[S, C]``: robot (s, c) starts at state s (``states["pose"]`` ``[S, 3]``, ``"vel"`` ``[S, 2]``,
     ``"goal_xy"`` ``[S, 2]``, ``"obs"`` ``[S, D]``), applies ``actions[s, c]`` once, then ``actor`` drives
     ``horizon`` steps deterministically: did it collide before its episode ended (goal, collision or time)?
 
     Robots of one chunk (at most ``chunk`` robots, whole states) share one NavSim; the outcome of a
-    branch does not depend on the chunking (robots do not see each other)."""
+    branch does not depend on the chunking (robots do not see each other).  Ray casting is nearly all
+    of the cost (1080 rays per robot-step); ``lidar_threads`` is PyBullet's ``rayTestBatch`` threads."""
     from fanav_trl.sim.env import NavSim  # the simulator only where branches are rolled out
 
     s, c = actions.shape[:2]
@@ -58,7 +60,8 @@ def branch_crashes(actor, scenario, states: Mapping[str, torch.Tensor], actions:
     for i in range(0, s, per):
         j = min(s, i + per)
         n = (j - i) * c
-        sim = NavSim(scenario, robot, num_envs=n, seed=seed, lidar_bins=int(states["obs"].shape[1]) - 4)
+        sim = NavSim(scenario, robot, num_envs=n, seed=seed, lidar_bins=int(states["obs"].shape[1]) - 4,
+                     lidar_threads=lidar_threads)
         try:
             sim.pose, sim.vel, sim.goal_xy = (np.repeat(states[k][i:j].numpy().astype(np.float64), c, 0)
                                               for k in ("pose", "vel", "goal_xy"))
