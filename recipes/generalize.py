@@ -31,9 +31,10 @@ in :func:`fanav_trl.stats.rate_interval`).  These rooms are never used for any c
 checkpoint, no setting is selected on them): they are evaluation-only, like the fixed trials.
 
 Each evaluation (one policy file on one density's rooms, or on the long-horizon suite) is kept in
-``out/cache/`` under a key of the file's bytes and the evaluator's settings (rooms included,
-:func:`fanav_trl.evaluate.cache_file`), so rerunning the same command after a kill evaluates only
-what is missing, and the tables come out the same.
+``out/cache/`` under a key of the file's bytes, the evaluator's settings and the rooms' and robot
+profile's content (:func:`cache_name`), so rerunning the same command after a kill evaluates only
+what is missing, and the tables come out the same.  After a change of the simulator's code, delete
+``out/cache``.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from __future__ import annotations
 import csv
 import glob
 import json
+import re
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -52,6 +54,7 @@ import torch
 from fanav_trl.config import known_keys, parse_config
 from fanav_trl.evaluate import EvalResult, Evaluator, cache_file, find_checkpoints, load_policy
 from fanav_trl.files import atomic_write
+from fanav_trl.sim.envargs import as_robot, as_scenario
 from fanav_trl.sim.procgen import RoomSpec, generate_suite
 from fanav_trl.sim.roomstats import obstacle_share
 from fanav_trl.sim.scenario import suite_rooms
@@ -86,8 +89,8 @@ def parse(argv: list[str]) -> tuple[GeneralizeConfig, dict[str, list[Path]]]:
         label, path = (key, val) if sep else (Path(arg).stem if arg.endswith(".pt") else Path(arg).name, arg)
         if label in policies:
             raise SystemExit(f"two policies are labelled {label!r}; name them label=path")
-        if any(ch in path for ch in "*?["):
-            found = sorted(Path(p) for p in glob.glob(path) if p.endswith(".pt"))
+        if not Path(path).exists() and any(ch in path for ch in "*?["):
+            found = sorted((Path(p) for p in glob.glob(path, recursive=True) if p.endswith(".pt")), key=_natural)
             if not found:
                 raise SystemExit(f"{label}: no actor .pt matches {path!r}")
             policies[label] = found
@@ -181,9 +184,23 @@ def main(argv=None) -> int:
     return 0
 
 
+def _natural(p: Path) -> list:
+    """Sort key: digit runs as numbers (``bc_seed2`` before ``bc_seed10``)."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", str(p))]
+
+
+def cache_name(path: Path, **evaluator_kwargs) -> str:
+    """The ``out/cache/`` file of one evaluation: :func:`fanav_trl.evaluate.cache_file`'s key of the actor's
+    bytes and the settings, plus the rooms' and the robot profile's content (an edited room file or
+    profile evaluates afresh; a change of the simulator's code does not: delete ``out/cache`` then)."""
+    content = {"rooms": [str(as_scenario(s)) for s in evaluator_kwargs["scenarios"]],
+               "robot": str(as_robot(evaluator_kwargs.get("robot", "turtlebot")))}
+    return cache_file(path, **evaluator_kwargs, content=content).name
+
+
 def _evaluate(path: Path, out: Path, **evaluator_kwargs) -> EvalResult:
     """One policy file under one Evaluator setting, read from ``out/cache/`` when it was evaluated before."""
-    cache = out / "cache" / cache_file(path, **evaluator_kwargs).name
+    cache = out / "cache" / cache_name(path, **evaluator_kwargs)
     if cache.is_file():
         return EvalResult.from_json(json.loads(cache.read_text()))
     res = Evaluator(**evaluator_kwargs)(load_policy(path))

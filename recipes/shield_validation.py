@@ -201,6 +201,7 @@ def main(argv: list[str] | None = None) -> dict:
     # ---- 2. the candidate-ranking check
     ranking: dict[str, dict] = {}
     per_state: dict[str, dict[str, dict]] = {}  # room -> scorer -> state_ranking()
+    pooled: dict[str, tuple] = {}  # room -> (scorer -> score [S, C], crash [S, C])
     g = torch.Generator().manual_seed(cfg.seed)
     for room in rooms if cfg.rank_states > 0 else []:
         st = states[room]
@@ -219,17 +220,10 @@ def main(argv: list[str] | None = None) -> dict:
         scores = {name: sc(flat_obs, acts.reshape(-1, 2)).reshape(s, c) for name, (sc, _) in scorers.items()}
         ranking[room] = {name: ranking_metrics(v, crash) for name, v in scores.items()}
         per_state[room] = {name: state_ranking(v, crash) for name, v in scores.items()}
-    if per_state:  # every room's states pooled, each state counted once
-        ranking["Overall"] = {}
-        for name in scorers:
-            per = [per_state[r][name] for r in per_state]
-            mixed = torch.cat([p["mixed"] for p in per])
-            ranking["Overall"][name] = {
-                "states": int(mixed.numel()), "mixed_states": int(mixed.sum()),
-                **{m: float(torch.cat([p[m] for p in per])[mixed].mean()) if mixed.any() else float("nan")
-                   for m in ("pair_auc", "top1_safe")},
-                **{m: float(np.nansum([ranking[r][name][m] * ranking[r][name]["mixed_states"] for r in per_state])
-                            / max(int(mixed.sum()), 1)) for m in ("random_safe", "actor_safe")}}
+        pooled[room] = (scores, crash)
+    if per_state:  # every room's states pooled, each state counted once (same candidates in every room)
+        ranking["Overall"] = {name: ranking_metrics(torch.cat([pooled[r][0][name] for r in pooled]),
+                                                    torch.cat([pooled[r][1] for r in pooled])) for name in scorers}
         if {"risk", "iql"} <= set(scorers):  # the question: does the risk critic rank better than IQL's Q?
             ranking["risk_minus_iql"] = {
                 m: dict(zip(("mean", "lo", "hi", "states"), paired_ranking_difference(

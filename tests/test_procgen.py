@@ -141,6 +141,28 @@ def test_generalize_recipe_tiny(tmp_path):
     paired = list(csv.DictReader(open(tmp_path / "pat" / "paired.csv")))
     assert [(r["label"], r["against"], r["suite"]) for r in paired] == [("same", "BC", "density 0")]
     assert {float(paired[0][k]) for k in ("SR", "SR_lo", "SR_hi", "CR", "CR_lo", "CR_hi")} == {0.0}
+    # another actor: the paired mean is the difference of the two rates, later label minus the first
+    import torch
+
+    from fanav_trl.learn.models import make_actor, save_actor
+
+    torch.manual_seed(0)
+    save_actor(make_actor(40, [0.0, -1.5707963267948966], [0.5, 1.5707963267948966], hidden=(16,)),
+               tmp_path / "rand.pt")
+    other = subprocess.run([*cmd[:2], f"demo={demo}", f"rand={tmp_path / 'rand.pt'}", "densities=0.0", "rooms=1",
+                            "tasks=4", "long_horizon=0", "max_steps=30", f"out={tmp_path / 'other'}"],
+                           capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert other.returncode == 0, other.stderr[-2000:]
+    rate = {r["label"]: r for r in csv.DictReader(open(tmp_path / "other" / "curve.csv"))}
+    (row,) = csv.DictReader(open(tmp_path / "other" / "paired.csv"))
+    for k in ("SR", "CR"):
+        assert float(row[k]) == pytest.approx(float(rate["rand"][k]) - float(rate["demo"][k]))
+    # another setting is another evaluation: max_steps=30 in the first folder adds new cache files
+    n_before = len(list((out / "cache").glob("*.json")))
+    more = subprocess.run([*cmd[:-2], "long_horizon=0", "max_steps=30", f"out={out}"], capture_output=True, text=True,
+                          cwd=ROOT, timeout=600)
+    assert more.returncode == 0, more.stderr[-2000:]
+    assert len(list((out / "cache").glob("*.json"))) == n_before + 2  # two densities, no long-horizon run
     none = subprocess.run([*cmd[:2], f"BC={tmp_path}/nothing*.pt"], capture_output=True, text=True, cwd=ROOT)
     assert none.returncode != 0 and "no actor .pt matches" in none.stderr and "Traceback" not in none.stderr
     bad = subprocess.run([sys.executable, str(ROOT / "recipes" / "generalize.py"), "rooms=2"], capture_output=True,

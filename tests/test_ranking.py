@@ -40,6 +40,19 @@ def test_branches_collide_where_the_geometry_says(box_room):
     assert branch_crashes(actor, box_room, {k: v[:0] for k, v in st.items()}, acts[:0]).shape == (0, 3)
     with pytest.raises(ValueError, match="horizon=-1 must be >= 0"):
         branch_crashes(actor, box_room, st, acts, horizon=-1)
+    with pytest.raises(ValueError, match=r"actions must be \[states, candidates >= 1, 2\]"):
+        branch_crashes(actor, box_room, st, acts[:, 0])
+    with pytest.raises(ValueError, match="with 2 rows"):
+        branch_crashes(actor, box_room, {**st, "vel": st["vel"][:1]}, acts)
+
+
+def test_branches_refuse_a_room_with_pedestrians():
+    from fanav_trl.sim.scenario import suite_rooms
+
+    actor = make_actor(40, LOW, HIGH, hidden=(16,))
+    room = suite_rooms("dynamic")[0]
+    with pytest.raises(ValueError, match="has pedestrians; branch_crashes rolls out static rooms only"):
+        branch_crashes(actor, room, _states([[1.0, 1.0, 0.0]]), torch.zeros(1, 2, 2))
 
 
 def test_state_ranking_counts_pairs_by_hand():
@@ -57,6 +70,11 @@ def test_state_ranking_counts_pairs_by_hand():
                  "actor_safe": 0.0}
     with pytest.raises(ValueError, match=r"both be \[states, candidates\]"):
         state_ranking(score[:, :2], crash)
+    with pytest.raises(ValueError, match="non-finite"):
+        state_ranking(torch.tensor([[0.1, float("nan")]]), torch.tensor([[True, False]]))
+    # equal lowest scores: the first candidate (the actor's own action) is the pick
+    tie = state_ranking(torch.tensor([[0.2, 0.2]]), torch.tensor([[True, False]]))
+    assert tie["top1_safe"].tolist() == [0.0] and tie["pair_auc"].tolist() == [0.5]
 
 
 def test_paired_difference_of_a_constant_gap_is_that_gap_and_drops_undefined_states():
@@ -69,6 +87,10 @@ def test_paired_difference_of_a_constant_gap_is_that_gap_and_drops_undefined_sta
     assert all(np.isnan(x) for x in paired_ranking_difference([torch.tensor([float("nan")])], [torch.zeros(1)])[:3])
     with pytest.raises(ValueError, match="same states"):
         paired_ranking_difference([torch.zeros(2)], [torch.zeros(3)])
+    # states are resampled within each group: two constant groups give no spread at all
+    # (resampling the ten states together would give a wide interval around 0.5)
+    assert paired_ranking_difference([torch.ones(5), torch.zeros(5)], [torch.zeros(5), torch.zeros(5)]) \
+        == (0.5, 0.5, 0.5, 10)
 
 
 def test_shield_validation_compares_the_risk_critic_with_iql(tmp_path):
@@ -95,7 +117,13 @@ def test_shield_validation_compares_the_risk_critic_with_iql(tmp_path):
     for name in ("risk", "iql"):
         assert room[name]["states"] == pooled[name]["states"] == 6  # near=1.0: every state is "near"
         assert pooled[name]["mixed_states"] == room[name]["mixed_states"] <= 6
+    # one room: the pooled row is that room's row
+    for name in ("risk", "iql"):
+        for k, v in room[name].items():
+            assert (math.isnan(v) and math.isnan(pooled[name][k])) or pooled[name][k] == pytest.approx(v), k
     diff = res["ranking"]["risk_minus_iql"]
+    if diff["pair_auc"]["states"]:
+        assert diff["pair_auc"]["mean"] == pytest.approx(room["risk"]["pair_auc"] - room["iql"]["pair_auc"])
     assert set(diff) == {"pair_auc", "top1_safe"} and diff["pair_auc"]["states"] == room["risk"]["mixed_states"]
     assert json.loads((tmp_path / "out" / "ranking.json").read_text())["risk_minus_iql"]["top1_safe"]["states"] \
         == diff["top1_safe"]["states"]

@@ -8,7 +8,8 @@ only where the outcomes differ within a state (a *mixed* state):
 
 * ``pair_auc`` -- the share of (crashing, safe) candidate pairs of the state whose crashing member it
   scores riskier, ties counting half (0.5 = chance, 1 = perfect);
-* ``top1_safe`` -- 1 if its lowest-score candidate is safe.
+* ``top1_safe`` -- 1 if its lowest-score candidate is safe; among equal lowest scores the first
+  candidate counts (column 0, the actor's own action: what a shield keeps when it cannot tell them apart).
 
 :func:`state_ranking` gives both per state (NaN where a state is not mixed), :func:`ranking_metrics` their
 means with the reference rates ``random_safe`` (share of safe candidates: a random pick) and
@@ -44,16 +45,26 @@ def branch_crashes(actor, scenario, states: Mapping[str, torch.Tensor], actions:
     ``"goal_xy"`` ``[S, 2]``, ``"obs"`` ``[S, D]``), applies ``actions[s, c]`` once, then ``actor`` drives
     ``horizon`` steps deterministically: did it collide before its episode ended (goal, collision or time)?
 
-    Robots of one chunk (at most ``chunk`` robots, whole states) share one NavSim; the outcome of a
-    branch does not depend on the chunking (robots do not see each other).  Ray casting is nearly all
+    Robots of one chunk (whole states, at most ``max(chunk, C)`` robots) share one NavSim; the outcome
+    of a branch does not depend on the chunking (robots do not see each other; static rooms only: a room
+    with pedestrians is refused, its crowd would need a state of its own per branch).  Ray casting is nearly all
     of the cost (1080 rays per robot-step); ``lidar_threads`` is PyBullet's ``rayTestBatch`` threads."""
     from fanav_trl.sim.env import NavSim  # the simulator only where branches are rolled out
+    from fanav_trl.sim.envargs import as_scenario
 
+    if actions.dim() != 3 or actions.shape[2] != 2 or actions.shape[1] < 1:
+        raise ValueError(f"actions must be [states, candidates >= 1, 2] (v, w), got {tuple(actions.shape)}")
     s, c = actions.shape[:2]
-    if s == 0:
-        return torch.zeros(0, c, dtype=torch.bool)
+    bad = [k for k in ("pose", "vel", "goal_xy", "obs") if k not in states or states[k].shape[0] != s]
+    if bad:
+        raise ValueError(f"states needs 'pose', 'vel', 'goal_xy', 'obs' with {s} rows (one per state), not {bad}")
     if horizon < 0 or chunk < 1:
         raise ValueError(f"horizon={horizon} must be >= 0 and chunk={chunk} >= 1")
+    scenario = as_scenario(scenario)
+    if scenario.pedestrians is not None:
+        raise ValueError(f"room {scenario.name!r} has pedestrians; branch_crashes rolls out static rooms only")
+    if s == 0:
+        return torch.zeros(0, c, dtype=torch.bool)
     act = deterministic(actor)
     per = max(1, int(chunk) // c)  # states per chunk
     out_rows = []
@@ -87,6 +98,8 @@ def state_ranking(score: torch.Tensor, crash: torch.Tensor) -> dict[str, torch.T
     if score.shape != crash.shape or score.dim() != 2:
         raise ValueError(f"score and crash must both be [states, candidates], got {tuple(score.shape)} and "
                          f"{tuple(crash.shape)}")
+    if not torch.isfinite(score).all():
+        raise ValueError("score has non-finite values (NaN or inf); a scorer must give every candidate a number")
     mixed = crash.any(1) & (~crash).any(1)
     # all (crashing i, safe j) pairs of a state at once: [S, C, C]
     diff = score[:, :, None] - score[:, None, :]
