@@ -9,7 +9,7 @@ Usage::
 Every positional argument is a policy: ``label=path`` or a path (labelled by its file or folder
 name); a path is an actor ``.pt``, a run folder (``actor.pt`` and/or ``seed_*/actor.pt``, one
 policy per seed, as :func:`fanav_trl.evaluate.find_checkpoints` reads it) or a pattern of actor files
-(``results/full/actors/bc_seed*.pt``: one policy per file, in sorted order).  Settings (``key=value``):
+(``results/full/actors/bc_seed*.pt``: one policy per file, digits in numeric order).  Settings (``key=value``):
 
 - ``densities=0.04,0.08,0.12`` obstacle shares of the floor; ``rooms=10`` procedural rooms per
   density; ``tasks=30`` tasks per room; ``gap=0.75`` narrowest gap (m); ``size=10`` room side (m);
