@@ -13,6 +13,7 @@ demonstrator:
 - runs/demonstrator/demonstrator.pt
 methods:
 - bc
+- iql_so
 - iql_ca
 seeds:
 - 0
@@ -25,9 +26,9 @@ collect:
   scenario: SEnv1
   total: 200000
   exp_ratio: 0.9
-  policy: auto
+  policy: results/rl_policy/rl_policy.pt
   seed: 0
-  workers: 2
+  workers: 1
   num_envs: 8
   frames_per_batch: 25
   segment: 20000
@@ -39,6 +40,7 @@ collect:
   - 0.05
   - 0.3
   noise_corr: 0.8
+  calibration: results/datasets/calibration_rl_policy.json
   progress: true
 train:
   steps: 300000
