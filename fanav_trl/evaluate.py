@@ -467,20 +467,28 @@ def _cache_key(path: Path, kwargs: dict) -> str:
     return hashlib.sha1(raw.encode()).hexdigest()[:16]
 
 
-def cache_file(path: str | Path, **evaluator_kwargs) -> Path:
-    """Where :func:`evaluate_cached` keeps (or would keep) the result of ``path`` under these settings."""
+def cache_file(path: str | Path, *, cache_dir: str | Path | None = None, content: dict | None = None,
+               **evaluator_kwargs) -> Path:
+    """Where :func:`evaluate_cached` keeps (or would keep) the result of ``path`` under these settings:
+    beside the actor file, or in ``cache_dir``; ``content`` (e.g. the rooms' file contents) joins the key."""
     path = Path(path)
-    return path.with_name(f"{path.stem}.eval_{_cache_key(path, evaluator_kwargs)}.json")
+    if content is not None:
+        evaluator_kwargs = {**evaluator_kwargs, "content": content}
+    name = f"{path.stem}.eval_{_cache_key(path, evaluator_kwargs)}.json"
+    return (Path(cache_dir) / name) if cache_dir is not None else path.with_name(name)
 
 
-def evaluate_cached(paths: Sequence[str | Path], *, workers: int = 1, **evaluator_kwargs) -> list[EvalResult]:
-    """:func:`evaluate_checkpoints` that keeps each result beside its actor file.
+def evaluate_cached(paths: Sequence[str | Path], *, workers: int = 1, cache_dir: str | Path | None = None,
+                    content: dict | None = None, trajectories: bool = True,
+                    **evaluator_kwargs) -> list[EvalResult]:
+    """:func:`evaluate_checkpoints` that keeps each result beside its actor file (or in ``cache_dir``).
 
     The result of ``<dir>/<stem>.pt`` goes to ``<dir>/<stem>.eval_<key>.json``
-    (:meth:`EvalResult.to_json` with trajectories, written atomically); ``key`` hashes the file's
-    bytes and the evaluator settings, so an identical later call reads it instead of evaluating (in
-    any clone, on any machine: the key holds no path or time), and an actor with other weights or
-    another setting evaluates afresh.
+    (:meth:`EvalResult.to_json`, with trajectories unless ``trajectories=False``, written atomically);
+    ``key`` hashes the file's bytes, the evaluator settings and ``content`` (anything else the result
+    depends on, such as the rooms' file contents), so an identical later call reads it instead of
+    evaluating (in any clone, on any machine: the key holds no path or time), and an actor with other
+    weights or another setting evaluates afresh.
     Policies are evaluated ``workers`` at a time (one at a time by default), so a killed run keeps
     every finished evaluation.
     """
@@ -488,7 +496,7 @@ def evaluate_cached(paths: Sequence[str | Path], *, workers: int = 1, **evaluato
     out: list[EvalResult | None] = [None] * len(paths)
     todo = []
     for i, p in enumerate(paths):
-        cache = cache_file(p, **evaluator_kwargs)
+        cache = cache_file(p, cache_dir=cache_dir, content=content, **evaluator_kwargs)
         if cache.is_file():
             out[i] = EvalResult.from_json(json.loads(cache.read_text()))
         else:
@@ -498,7 +506,8 @@ def evaluate_cached(paths: Sequence[str | Path], *, workers: int = 1, **evaluato
         part = todo[k:k + chunk]
         results = evaluate_checkpoints([p for _, p, _ in part], workers=workers, **evaluator_kwargs)
         for (i, _, cache), res in zip(part, results):
-            text = json.dumps(res.to_json(trajectories=True))
+            text = json.dumps(res.to_json(trajectories=trajectories))
+            cache.parent.mkdir(parents=True, exist_ok=True)
             atomic_write(cache, lambda tmp, text=text: Path(tmp).write_text(text), durable=False)
             out[i] = res
     return out  # type: ignore[return-value]

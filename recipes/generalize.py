@@ -52,8 +52,7 @@ import numpy as np
 import torch
 
 from fanav_trl.config import known_keys, parse_config
-from fanav_trl.evaluate import EvalResult, Evaluator, cache_file, find_checkpoints, load_policy
-from fanav_trl.files import atomic_write
+from fanav_trl.evaluate import EvalResult, cache_file, evaluate_cached, find_checkpoints
 from fanav_trl.sim.envargs import as_robot, as_scenario
 from fanav_trl.sim.procgen import RoomSpec, generate_suite
 from fanav_trl.sim.roomstats import obstacle_share
@@ -189,25 +188,23 @@ def _natural(p: Path) -> list:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", str(p))]
 
 
+def _content(evaluator_kwargs: dict) -> dict:
+    """The rooms' and the robot profile's content, part of every cache key (an edited room file or
+    profile evaluates afresh; a change of the simulator's code does not: delete ``out/cache`` then)."""
+    return {"rooms": [str(as_scenario(s)) for s in evaluator_kwargs["scenarios"]],
+            "robot": str(as_robot(evaluator_kwargs.get("robot", "turtlebot")))}
+
+
 def cache_name(path: Path, **evaluator_kwargs) -> str:
     """The ``out/cache/`` file of one evaluation: :func:`fanav_trl.evaluate.cache_file`'s key of the actor's
-    bytes and the settings, plus the rooms' and the robot profile's content (an edited room file or
-    profile evaluates afresh; a change of the simulator's code does not: delete ``out/cache`` then)."""
-    content = {"rooms": [str(as_scenario(s)) for s in evaluator_kwargs["scenarios"]],
-               "robot": str(as_robot(evaluator_kwargs.get("robot", "turtlebot")))}
-    return cache_file(path, **evaluator_kwargs, content=content).name
+    bytes and the settings, plus the rooms' and the robot profile's content."""
+    return cache_file(path, content=_content(evaluator_kwargs), **evaluator_kwargs).name
 
 
 def _evaluate(path: Path, out: Path, **evaluator_kwargs) -> EvalResult:
     """One policy file under one Evaluator setting, read from ``out/cache/`` when it was evaluated before."""
-    cache = out / "cache" / cache_name(path, **evaluator_kwargs)
-    if cache.is_file():
-        return EvalResult.from_json(json.loads(cache.read_text()))
-    res = Evaluator(**evaluator_kwargs)(load_policy(path))
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(res.to_json())
-    atomic_write(cache, lambda tmp: Path(tmp).write_text(text), durable=False)
-    return res
+    return evaluate_cached([path], cache_dir=out / "cache", content=_content(evaluator_kwargs),
+                           trajectories=False, **evaluator_kwargs)[0]
 
 
 def _paired_rows(outcomes: dict) -> list[dict]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -16,6 +17,7 @@ import fanav_trl.evaluate as evaluate_module
 from fanav_trl.evaluate import (
     EvalResult,
     Evaluator,
+    cache_file,
     check_observation_layout,
     evaluate_cached,
     find_checkpoints,
@@ -240,6 +242,23 @@ def test_evaluate_cached_keeps_each_result_beside_its_actor(tmp_path, wall_room,
     save_actor(_actor(seed=4), actor)
     evaluate_cached([actor], **kw)
     assert len(list(actor.parent.glob("actor.eval_*.json"))) == 3
+
+
+def test_evaluate_cached_into_a_cache_dir_with_content_in_the_key(tmp_path, wall_room, monkeypatch):
+    actor = save_actor(_actor(seed=3), tmp_path / "run" / "actor.pt")
+    kw = dict(scenarios=[wall_room], trials=1, tasks=2, max_steps=5)
+    cache = tmp_path / "out" / "cache"
+    (first,) = evaluate_cached([actor], cache_dir=cache, content={"rooms": ["a"]}, trajectories=False, **kw)
+    assert list(actor.parent.glob("*.eval_*.json")) == []  # nothing beside the actor
+    (written,) = cache.glob("actor.eval_*.json")
+    assert written == cache_file(actor, cache_dir=cache, content={"rooms": ["a"]}, **kw)
+    assert "trajectories" not in json.loads(written.read_text())
+    # the content joins the key: the same call reads the file; other content is another file
+    monkeypatch.setattr(evaluate_module, "evaluate_checkpoints", lambda *a, **k: pytest.fail("evaluated again"))
+    (again,) = evaluate_cached([actor], cache_dir=cache, content={"rooms": ["a"]}, **kw)
+    assert again.rates == first.rates
+    assert cache_file(actor, cache_dir=cache, content={"rooms": ["b"]}, **kw) != written
+    assert cache_file(actor, **kw).parent == actor.parent and cache_file(actor, **kw).name != written.name
 
 
 def test_find_checkpoints_orders_seeds_and_loads(tmp_path):
