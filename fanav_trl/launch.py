@@ -19,11 +19,12 @@ checkpoint atomically, exactly as :func:`~fanav_trl.learn.training.train` does i
 
 What runs as pieces (:func:`train_runs`, :func:`evaluate_all`, ``recipes/collect.py launcher=ray``):
 
-* training: one piece per training stack (the IQL runs side by side, the BC runs, each method
-  without a fused phase: the stacks :func:`~fanav_trl.learn.training.train_stack` forms, trained
-  independently of each other, so splitting them changes no number) or, with ``stack=False``, one
-  piece per run; a piece reserves ``num_threads`` CPUs and reads the dataset from its path.  A retried
-  training piece resumes its runs from their last checkpoints.
+* training: one piece per training stack (the IQL runs side by side, the BC runs, the FISOR-style
+  runs, the DWBC runs, each method without a fused phase: the stacks
+  :func:`~fanav_trl.learn.training.train_stack` forms, trained independently of each other, so
+  splitting them changes no number) or, with ``stack=False``, one piece per run; a piece reserves
+  ``num_threads`` CPUs and reads the dataset from its path.  A retried training piece resumes its
+  runs from their last checkpoints.
 * evaluation: one piece per policy x room (each room is its own batched rollout with the evaluator's
   fixed tasks and seed), merged into one :class:`~fanav_trl.evaluate.EvalResult` per policy with
   :func:`merge_rooms` -- the same numbers as one :class:`~fanav_trl.evaluate.Evaluator` call.

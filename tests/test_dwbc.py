@@ -133,8 +133,8 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path, data, fused):
         train(dataclasses.replace(cfg_b, fused=not fused, steps=80), data)
 
 
-def test_a_stack_of_seeds_resumes_and_equals_separate_reference_runs(tmp_path, data):
-    """train_seeds(vectorized=True): the generic stacked path (K runs in one ReferenceEngine), killed and resumed."""
+def test_a_stack_of_seeds_resumes_and_matches_single_fused_runs(tmp_path, data):
+    """train_seeds(vectorized=True): K DWBC runs in one fused stack (StackedDWBC), killed and resumed."""
     cfg = TrainConfig(method="dwbc", steps=40, run_dir=str(tmp_path / "v"), **TINY)
     calls = []
 
@@ -148,11 +148,11 @@ def test_a_stack_of_seeds_resumes_and_equals_separate_reference_runs(tmp_path, d
     assert calls[0] == torch.Size([2])
     res = train_seeds(cfg, [0, 1], data, vectorized=True)
     assert [r.resumed_from for r in res] == [20, 20] and [r.step for r in res] == [40, 40]
-    for s, r in zip((0, 1), res):
-        alone = train(dataclasses.replace(cfg, seed=s, run_dir=str(tmp_path / f"s{s}")), data)
+    for s, r in zip((0, 1), res):  # each seed of the stack reaches what a fused run of it alone reaches
+        alone = train(dataclasses.replace(cfg, seed=s, fused=True, run_dir=str(tmp_path / f"s{s}")), data)
         sa = torch.load(r.actor_path, weights_only=True)["state_dict"]
         sb = torch.load(alone.actor_path, weights_only=True)["state_dict"]
-        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+        assert max((sa[k] - sb[k]).abs().max().item() for k in sa) < 1e-4
 
 
 def test_discriminator_learning_rate_is_its_own(data):

@@ -10,6 +10,7 @@ import torch
 
 from fanav_trl.learn import fused
 from fanav_trl.learn.fused import FusedData, StackedIQL, StackedSampler, check_precision, stack_batches
+from fanav_trl.learn.methods import METHODS
 from fanav_trl.learn.training import Run, TrainConfig, synthetic_rows, train, train_seeds, train_stack
 
 torch.set_num_threads(1)
@@ -40,13 +41,14 @@ def _reference_step(run, mix, act):
     loss, opt = run.loss, run.optim
     out = {}
     if mix is not None:
-        for name, fn in (("value", loss.value_loss), ("qvalue", loss.qvalue_loss)):
-            lo, _ = fn(mix)
+        for name in run.spec.phases:
+            lo, _ = getattr(loss, f"{name}_loss")(mix)
             opt[name].zero_grad(set_to_none=True)
             lo.backward()
             opt[name].step()
             out[f"loss_{name}"] = lo.item()
-        run.updater.step()
+        if run.updater is not None:
+            run.updater.step()
     la, _ = loss.actor_loss(act if act is not None else mix)
     opt["actor"].zero_grad(set_to_none=True)
     la.backward()
@@ -57,8 +59,11 @@ def _reference_step(run, mix, act):
 
 @pytest.mark.parametrize(
     ("method", "actor_batch"),
-    [("iql_ca", "separate"), ("iql_ca", "shared"), ("iql_dm", "separate"), ("bc", "separate")],
-)
+    [
+        ("iql_ca", "separate"), ("iql_ca", "shared"), ("iql_dm", "separate"), ("bc", "separate"),
+        ("fisor", "separate"), ("fisor", "shared"), ("dwbc", "separate"),
+    ],
+)  # fmt: skip
 def test_fused_equals_reference_update_on_the_same_batches(data, method, actor_batch):
     cfg = TrainConfig(method=method, actor_batch=actor_batch, reward_scale=0.5, **SMALL)
     ref = Run(cfg, data, torch.device("cpu"))
@@ -81,8 +86,10 @@ def test_fused_equals_reference_update_on_the_same_batches(data, method, actor_b
         eng.write_back(0, fused_run.loss)
         if step in (1, 4):  # the same parameters (online, target Q) after one and after a few steps
             assert _max_diff(_params(ref), _params(fused_run)) < 2e-6
-    if method != "bc":
+    if METHODS[method].has_critic:
         assert any("target_qvalue" in k for k in _params(fused_run))
+    if method == "fisor":  # the target Q_h is compared too
+        assert any("target_feasibility_qvalue" in k for k in _params(fused_run))
     # the TorchRL actor of the run reads the written-back parameters
     sd = fused_run.actor.state_dict()
     assert any(torch.equal(v, fused_run.loss.actor_network_params.flatten_keys()[k]) for k, v in sd.items())
@@ -185,8 +192,49 @@ def test_compiled_step_equals_eager_step(data, precision):
                 assert err_c < 1.5 * err_e + 2e-3, (name, x.shape, err_c, err_e)
 
 
+@pytest.mark.parametrize("method", ["fisor", "dwbc"])
+def test_compiled_peer_phase_sets_equal_eager(data, method):
+    """torch.compile of the FISOR-style and DWBC phases == their eager phases (fp32; the full preset compiles)."""
+    cfgs = [TrainConfig(method=method, seed=s, **dict(SMALL, hidden=(64, 64))) for s in (0, 1)]
+    eager, compiled = (
+        StackedIQL.from_runs([Run(c, data, torch.device("cpu")) for c in cfgs], compile=c) for c in (False, True)
+    )
+    assert type(eager).__name__ == {"fisor": "StackedFISOR", "dwbc": "StackedDWBC"}[method]
+    runs = [Run(c, data, torch.device("cpu")) for c in cfgs]
+    sampler = StackedSampler.from_runs(runs, FusedData.from_run(runs[0]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a compile failure (eager fallback) would fail the test
+        for _ in range(3):
+            mix, act = sampler.sample()
+            a, b = eager.step(mix, act), compiled.step(mix, act)
+            assert set(a) == set(b)
+            for name in a:
+                assert b[name].tolist() == pytest.approx(a[name].tolist(), rel=1e-5, abs=1e-6), name
+    assert compiled.compiled
+    worst = max((x - y).abs().max().item() for x, y in zip(eager.actor, compiled.actor))
+    assert worst < 1e-6, worst
+
+
+def test_fisor_update_needs_the_cost_column(data):
+    cfg = TrainConfig(method="fisor", **SMALL)
+    run = Run(cfg, data, torch.device("cpu"))
+    eng = StackedIQL.from_runs([run])
+    no_cost = {"exp": data["exp"].exclude(("next", "collision")), "col": data["col"].exclude(("next", "collision"))}
+    with pytest.raises(ValueError, match="collision"):  # a run refuses such rows up front
+        Run(cfg, no_cost, torch.device("cpu"))
+    store = FusedData(no_cost["exp"], no_cost["col"], low=cfg.action_low, high=cfg.action_high, a_lo=run.a_lo,
+                      a_hi=run.a_hi)  # fmt: skip
+    assert not store.has_cost and FusedData.from_run(run).has_cost
+    mix, act = StackedSampler.from_runs([run], store).sample()
+    with pytest.raises(ValueError, match="cost column") as err:
+        eng.step(mix, act)
+    assert "\n" not in str(err.value)
+
+
 def _slice(b, k):
-    return fused.Batch(**{f: getattr(b, f)[k : k + 1] for f in fused.Batch.__dataclass_fields__})
+    return fused.Batch(
+        **{f: None if getattr(b, f) is None else getattr(b, f)[k : k + 1] for f in fused.Batch.__dataclass_fields__}
+    )
 
 
 def test_sampler_ratio_semantics():
@@ -379,15 +427,18 @@ def test_stack_of_all_methods_and_refusals(tmp_path, data):
     assert "loss_qvalue" not in res[-1].history[-1] and res[0].history[-1]["stack_size"] == 6.0
     assert res[2].history[-1]["col_rows"] == 0.0  # iql_so: D_exp only
     assert "loss_feasibility_value" in res[6].history[-1] and "loss_discriminator" in res[8].history[-1]
-    # the runs without a fused phase (fisor, dwbc) reach what separate reference runs reach, bit for bit
-    for i in (7, 9):
-        ref = train(dataclasses.replace(cfgs[i], fused=False, run_dir=str(tmp_path / f"ref_{i}")), data)
+    # fisor and dwbc form stacks of their own (2 runs each), seeds 0 and 1 apart
+    assert res[6].history[-1]["stack_size"] == res[8].history[-1]["stack_size"] == 2.0
+    for i in (6, 8):
         sa = torch.load(res[i].actor_path, weights_only=True)["state_dict"]
-        sb = torch.load(ref.actor_path, weights_only=True)["state_dict"]
-        assert all(torch.equal(sa[k], sb[k]) for k in sa), cfgs[i].method
-    runs = [Run(c, data, torch.device("cpu")) for c in cfgs[6:8]]
-    with pytest.raises(ValueError, match="no fused phase"):
+        sb = torch.load(res[i + 1].actor_path, weights_only=True)["state_dict"]
+        assert not all(torch.equal(sa[k], sb[k]) for k in sa), cfgs[i].method
+    runs = [Run(c, data, torch.device("cpu")) for c in cfgs[6:10]]
+    with pytest.raises(ValueError, match="cannot share a stack") as err:  # fisor and dwbc runs in one stack
         StackedIQL.from_runs(runs)
+    assert "\n" not in str(err.value)
+    with pytest.raises(ValueError, match="cannot build"):
+        fused.StackedDWBC.from_runs(runs[:2])  # fisor runs through the DWBC engine
     with pytest.raises(ValueError) as err:
         train_stack([cfgs[0], dataclasses.replace(cfgs[1], lr=1e-3, run_dir=str(tmp_path / "x"))], data)
     assert "lr" in str(err.value) and "\n" not in str(err.value)

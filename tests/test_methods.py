@@ -45,8 +45,8 @@ def test_the_four_methods_as_the_paper_defines_them_and_the_two_peers():
     assert {m: (s.phases, s.fused) for m, s in METHODS.items()} == {
         "bc": ((), "bc"), "iql_dm": (("value", "qvalue"), "iql"), "iql_so": (("value", "qvalue"), "iql"),
         "iql_ca": (("value", "qvalue"), "iql"),
-        "fisor": (("value", "qvalue", "feasibility_value", "feasibility_qvalue"), None),
-        "dwbc": (("discriminator",), None),
+        "fisor": (("value", "qvalue", "feasibility_value", "feasibility_qvalue"), "fisor"),
+        "dwbc": (("discriminator",), "dwbc"),
     }  # fmt: skip
     assert METHODS["fisor"].loss is FeasibilityIQLLoss and METHODS["fisor"].has_critic  # V, twin Q for diagnostics
     assert METHODS["dwbc"].loss is DWBCLoss and not METHODS["dwbc"].has_critic
@@ -95,9 +95,9 @@ def test_spec_refusals():
 
 
 @pytest.mark.parametrize("method", ["fisor", "dwbc"])
-def test_the_peer_methods_train_with_both_engines_to_the_same_numbers(tmp_path, data, method):
-    """fused=True runs a method without a fused phase through the generic stacked path: the reference
-    losses of the run, the same batches, so the same parameters bit for bit."""
+def test_the_peer_methods_train_with_both_engines(tmp_path, data, method):
+    """Both engines train the peer methods, log the same losses and checkpoint the same networks (the
+    fused phase sets equal the reference losses on the same batches: tests/test_fused.py)."""
     res = {}
     for fused in (False, True):
         cfg = TrainConfig(method=method, fused=fused, run_dir=str(tmp_path / f"{method}_{fused}"), steps=20, **TINY)
@@ -112,8 +112,13 @@ def test_the_peer_methods_train_with_both_engines_to_the_same_numbers(tmp_path, 
     }[method]
     assert names | {"loss_actor", "col_rows"} <= set(res[True].history[-1])
     assert col_rows[0] <= res[True].history[-1]["col_rows"] <= col_rows[1]
-    a = torch.load(tmp_path / f"{method}_False" / "checkpoints" / "ckpt_00000020.pt", weights_only=True)["loss"]
-    b = torch.load(tmp_path / f"{method}_True" / "checkpoints" / "ckpt_00000020.pt", weights_only=True)["loss"]
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    for k in ("loss_actor", *names):
-        assert [r[k] for r in res[False].history] == [r[k] for r in res[True].history]
+    a = torch.load(tmp_path / f"{method}_False" / "checkpoints" / "ckpt_00000020.pt", weights_only=True)
+    b = torch.load(tmp_path / f"{method}_True" / "checkpoints" / "ckpt_00000020.pt", weights_only=True)
+    assert a["loss"].keys() == b["loss"].keys() and all(a["loss"][k].shape == b["loss"][k].shape for k in a["loss"])
+    assert "fused" not in a and set(b["fused"]["optim"]) == {*names_to_phases(names), "actor"}
+    # the fused engine's own sampling stream: other batches, so other parameters
+    assert not all(torch.equal(a["loss"][k], b["loss"][k]) for k in a["loss"])
+
+
+def names_to_phases(names: set[str]) -> set[str]:
+    return {n.removeprefix("loss_") for n in names}

@@ -130,9 +130,9 @@ class DWBCLoss(LossModule):
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
     out_keys = ["loss_discriminator", "loss_actor", "entropy"]
-    # the engines' update protocol (fanav_trl.learn.methods); no hand-fused phases: the generic stacked path
+    # the engines' update protocol (fanav_trl.learn.methods); fused: fanav_trl.learn.fused.StackedDWBC
     update_phases = ("discriminator",)
-    fused_update = None
+    fused_update = "dwbc"
     phase_lr = {"discriminator": "dwbc_discriminator_lr"}
 
     actor_network: ProbabilisticTensorDictSequential

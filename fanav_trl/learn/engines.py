@@ -147,9 +147,9 @@ class ReferenceEngine:
 
 
 class StackedEngine:
-    """K runs updated together by the fused update (:class:`~fanav_trl.learn.fused.StackedIQL` on
-    batches from one :class:`~fanav_trl.learn.fused.StackedSampler`); its checkpoint part per run is
-    ``{"fused": {"optim": ..., "sampler": ...}}``."""
+    """K runs updated together by the fused update (:class:`~fanav_trl.learn.fused.StackedIQL` or the
+    subclass of the runs' phase set, on batches from one :class:`~fanav_trl.learn.fused.StackedSampler`);
+    its checkpoint part per run is ``{"fused": {"optim": ..., "sampler": ...}}``."""
 
     mean_dtype = torch.float32  # window means divided on the device, in the losses' dtype
 
@@ -168,7 +168,8 @@ class StackedEngine:
         losses = self.engine.step(mix, act)
         if mix is not None:
             losses["col_rows"] = self.sampler.last_col_count
-        losses.pop("entropy", None)
+        for name in ("entropy", "infeasible_share"):  # the losses only, as ReferenceEngine returns
+            losses.pop(name, None)
         return losses
 
     def check_finite(self) -> None:

@@ -147,9 +147,9 @@ class FeasibilityIQLLoss(IQLLoss):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    # the engines' update protocol (fanav_trl.learn.methods); no hand-fused phases: the generic stacked path
+    # the engines' update protocol (fanav_trl.learn.methods); fused: fanav_trl.learn.fused.StackedFISOR
     update_phases = ("value", "qvalue", "feasibility_value", "feasibility_qvalue")
-    fused_update = None
+    fused_update = "fisor"
 
     feasibility_value_network: TensorDictModule
     feasibility_value_network_params: TensorDictParams

@@ -29,8 +29,10 @@ the IQL one here, every other loss declares it as class attributes):
 * ``from_config(actor, cfg, obs_dim, act_dim)``: the loss with its networks, built from a
   :class:`~fanav_trl.learn.run.TrainConfig` (the IQL one for ``IQLLoss``: twin Q and V of
   ``cfg.hidden``, ``expectile``, ``temperature``, TD(0) at ``gamma``).
-* ``fused_update``: the phase set of :class:`~fanav_trl.learn.fused.StackedIQL` that computes this
-  loss by hand (``"iql"``: expectile V, TD(0) twin Q, advantage-weighted actor; ``"bc"``), or
+* ``fused_update``: the phase set of :mod:`fanav_trl.learn.fused` that computes this loss by hand
+  (``"iql"``: expectile V, TD(0) twin Q, advantage-weighted actor; ``"bc"``; ``"fisor"``: IQL's plus
+  the feasibility critics and FISOR's actor weights, :class:`~fanav_trl.learn.fused.StackedFISOR`;
+  ``"dwbc"``: discriminator and weighted BC, :class:`~fanav_trl.learn.fused.StackedDWBC`), or
   ``None``: the stacked engine then runs the K runs' reference losses one after another inside one
   step (same batches, same numbers as :func:`~fanav_trl.learn.training.train` with ``fused=False``;
   ``precision`` and ``compile`` apply to fused phases only, so such runs train in float32, eagerly).
@@ -50,7 +52,7 @@ Examples:
     >>> METHODS["bc"].has_critic, METHODS["bc"].display
     (False, 'BC')
     >>> METHODS["dwbc"].critic_ratio(0.015), METHODS["dwbc"].phases, METHODS["dwbc"].fused
-    (0.5, ('discriminator',), None)
+    (0.5, ('discriminator',), 'dwbc')
     >>> METHODS["fisor"].phases
     ('value', 'qvalue', 'feasibility_value', 'feasibility_qvalue')
 """
@@ -81,7 +83,7 @@ __all__ = [
 CRITIC_DATA = ("exp", "mixed", "union", "balanced")
 ACTOR_DATA = ("exp", "union", "critic")
 ACTOR_MASKS = ("exp", "all")
-FUSED_UPDATES = ("iql", "bc")
+FUSED_UPDATES = ("iql", "bc", "fisor", "dwbc")
 IQL_PHASES = ("value", "qvalue")
 
 
@@ -157,7 +159,7 @@ class MethodSpec:
 
     @property
     def fused(self) -> str | None:
-        """The StackedIQL phase set implementing the loss (``"iql"``, ``"bc"``), or None (generic path)."""
+        """The fused phase set implementing the loss (one of :data:`FUSED_UPDATES`), or None (generic path)."""
         return _declared(self.loss, "fused_update")
 
     @property

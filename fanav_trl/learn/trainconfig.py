@@ -54,8 +54,8 @@ class TrainConfig:
     temperature beta of the advantage weights ``exp(beta * A)`` (clamped at 100). The ``feasibility_*``
     fields are FISOR's (method ``fisor``, :mod:`fanav_trl.learn.feasibility`), the ``dwbc_*`` ones
     DWBC's (method ``dwbc``, :mod:`fanav_trl.learn.dwbc`), with those papers' code defaults.
-    ``precision`` and ``compile`` apply to fused phases; a method without one (``fisor``, ``dwbc``)
-    trains in float32, eagerly, also with ``fused=True``.
+    ``precision`` and ``compile`` apply to fused phases (every built-in method has one); a method
+    registered without one trains in float32, eagerly, also with ``fused=True``.
     """
 
     method: str = "iql_ca"  # a key of fanav_trl.learn.methods.METHODS: iql_ca | iql_so | iql_dm | bc | fisor | dwbc

@@ -13,7 +13,8 @@ mask differ between them):
    ``actor_batch="shared"`` reuses ``B_mix`` instead (for IQL-CA masked to its exp rows).
 
 BC trains the same actor by maximum likelihood on D_exp batches (no critics). Every other method
-(FISOR-style ``fisor``, ``dwbc``) runs the phases its spec names (:mod:`fanav_trl.learn.methods`).
+(FISOR-style ``fisor``, ``dwbc``) runs the phases its spec names (:mod:`fanav_trl.learn.methods`);
+each has its own fused phase set too.
 
 Fast path: ``fused=True`` runs the same step through :mod:`fanav_trl.learn.fused` (raw tensors,
 batched matmuls, fused Adam, no per-step host syncs, its own index sampler with the same ratio
@@ -187,8 +188,9 @@ def train_seeds(cfg: TrainConfig, seeds, data=None, *, vectorized: bool = False,
 
 def stack_groups(cfgs) -> list[list[int]]:
     """The indices of ``cfgs`` (TrainConfigs) that :func:`train_stack` trains as one stack, in its order:
-    the IQL-family runs (fused ``"iql"``), then the BC runs (fused ``"bc"``), then, per method without a
-    fused phase, its runs (stepped by :class:`ReferenceEngine`); within a stack, the order of ``cfgs``.
+    the IQL-family runs (fused ``"iql"``), then those of every other fused phase set (``"bc"``,
+    ``"dwbc"``, ``"fisor"``), then, per method without a fused phase, its runs (stepped by
+    :class:`ReferenceEngine`); within a stack, the order of ``cfgs``.
 
     Examples:
         >>> from fanav_trl.learn.training import TrainConfig, stack_groups
@@ -236,9 +238,10 @@ def train_stack(
 
     ``cfgs``: TrainConfigs that may differ only in :data:`STACK_VARYING` (seed, method, ratio,
     run_dir); the runs are stacked by their method's fused phase set (``MethodSpec.fused``): IQL
-    methods share one stack, BC runs (no critics) form a second one, and the runs of each method
-    without a fused phase (``fisor``, ``dwbc``) one more, stepped by :class:`ReferenceEngine` (their
-    reference losses one after another in each step: the numbers of ``fused=False``), in that order.
+    methods share one stack, BC, FISOR-style and DWBC runs one stack each, and the runs of each
+    method without a fused phase (one registered from outside) one more, stepped by
+    :class:`ReferenceEngine` (their reference losses one after another in each step: the numbers of
+    ``fused=False``), in that order.
     Each run writes its own run folder exactly as :func:`train` does (config, checkpoints with the
     fused optimizer and sampler state, actors, logs) and resumes from it; the runs of a stack must
     resume from the same step (runs already finished are skipped). ``callback(step, losses)`` gets

@@ -11,7 +11,7 @@ plain Adam optimizers. This package computes the same Algorithm-1 step on raw te
   formula that :meth:`StackedIQL.flops_per_step` and ``bench/train_throughput.py`` use;
 * :mod:`.sampler` -- the flat row storage (:class:`FusedData`) and the K-run index sampler
   (:class:`StackedSampler`);
-* :mod:`.engine` -- the update itself (:class:`StackedIQL`).
+* :mod:`.engine` -- the update itself (:class:`StackedIQL`; :class:`StackedFISOR`, :class:`StackedDWBC`).
 
 How it works:
 
@@ -67,9 +67,13 @@ With ``K`` runs stacked, run ``k``'s slice of every parameter, gradient and Adam
 a separate run would hold (the summed loss has block-diagonal gradients; Adam is element-wise), so
 one stacked update equals K separate updates on the same batches to float tolerance (matmul blocking
 may differ). Different IQL methods share a stack (their batches' collision shares and actor masks
-are per run); BC runs form their own stack (no critics). Methods whose loss has no phase set here
-(``MethodSpec.fused is None``: ``fisor``, ``dwbc``) are refused by :meth:`StackedIQL.from_runs`;
-:func:`~fanav_trl.learn.training.train_stack` steps them with the reference engine instead.
+are per run); BC runs form their own stack (no critics), and so do FISOR-style runs
+(:class:`StackedFISOR`: IQL's phases plus the feasibility critics ``V_h`` / twin ``Q_h`` and FISOR's
+piecewise actor weights) and DWBC runs (:class:`StackedDWBC`: the discriminator and the weighted
+BC actor); :meth:`StackedIQL.from_runs` builds the one the runs' ``MethodSpec.fused`` names. A
+method whose loss has no phase set here (``MethodSpec.fused is None``, e.g. one registered from
+outside) is refused by it; :func:`~fanav_trl.learn.training.train_stack` steps such runs with the
+reference engine instead.
 
 Examples:
     >>> import torch
@@ -90,7 +94,7 @@ Examples:
 
 
 from fanav_trl.learn.fused import platform
-from fanav_trl.learn.fused.engine import MAX_WEIGHT, StackedIQL
+from fanav_trl.learn.fused.engine import MAX_WEIGHT, StackedDWBC, StackedFISOR, StackedIQL
 from fanav_trl.learn.fused.mlp import layer_dtypes, mlp_backward, mlp_flops, mlp_forward
 from fanav_trl.learn.fused.platform import (
     DENORMAL_FLUSH_EVERY,
@@ -117,6 +121,8 @@ __all__ = [
     "StackedSampler",
     "run_ratios",
     "StackedIQL",
+    "StackedFISOR",
+    "StackedDWBC",
     "layer_dtypes",
     "mlp_forward",
     "mlp_backward",

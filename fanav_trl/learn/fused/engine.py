@@ -10,6 +10,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from fanav_trl.learn.dwbc import D_CLIP, dwbc_weights
+from fanav_trl.learn.feasibility import feasibility_weights
 from fanav_trl.learn.fused.mlp import (
     flat_params,
     layer_dtypes,
@@ -23,7 +25,7 @@ from fanav_trl.learn.fused.platform import DENORMAL_FLUSH_EVERY, check_precision
 from fanav_trl.learn.fused.sampler import Batch
 from fanav_trl.learn.methods import METHODS
 
-__all__ = ["MAX_WEIGHT", "StackedIQL"]
+__all__ = ["MAX_WEIGHT", "StackedIQL", "StackedFISOR", "StackedDWBC"]
 
 MAX_WEIGHT = 100.0  # advantage-weight clamp of IQLLoss
 
@@ -92,7 +94,7 @@ class StackedIQL:
         self.half_log_2pi = math.log(math.sqrt(2 * math.pi))
 
         def on_device(ts):  # plain tensors: the gradients are computed by hand (mlp_backward)
-            return [t.to(self.device) for t in ts]
+            return _on(ts, self.device)
 
         lowp = self.lowp_dtype
         self.actor = on_device(stack_linear(actor_params, None))
@@ -138,18 +140,26 @@ class StackedIQL:
                 f"method(s) {unfused} have no fused phase; train them with train_stack (the generic "
                 "stacked path, ReferenceEngine) or fused=False"
             )
-        crit = [sp.fused == "iql" for sp in specs]
-        if len(set(crit)) > 1:
-            raise ValueError("BC and IQL runs cannot share a stack (BC has no critics); stack them separately")
+        kinds = sorted({sp.fused for sp in specs})
+        if len(kinds) > 1:
+            raise ValueError(
+                f"runs of phase sets {kinds} cannot share a stack (BC has no critics; fisor and dwbc have "
+                "their own networks); stack them separately"
+            )
+        kind = kinds[0]
+        engine_cls = {"iql": StackedIQL, "bc": StackedIQL, "fisor": StackedFISOR, "dwbc": StackedDWBC}[kind]
+        if not issubclass(engine_cls, cls):
+            raise ValueError(f"{cls.__name__}.from_runs cannot build the {kind!r} phase set; use StackedIQL.from_runs")
         ext = _scale_mapping(runs[0].actor)
         kw = {}
-        if crit[0]:
+        if kind in ("iql", "fisor"):
             kw = dict(
                 value_params=[flat_params(r.loss.value_network_params) for r in runs],
                 q_params=[flat_params(r.loss.qvalue_network_params) for r in runs],
                 target_q_params=[flat_params(r.loss.target_qvalue_network_params) for r in runs],
             )
-        return cls(
+        kw.update(engine_cls._extra_from_runs(runs))
+        return engine_cls(
             [flat_params(r.loss.actor_network_params) for r in runs],
             **kw,
             mask_by_exp=[sp.actor_mask == "exp" for sp in specs],
@@ -164,6 +174,11 @@ class StackedIQL:
             compile=getattr(cfg, "compile", False) if compile is None else compile,
             device=runs[0].device if device is None else device,
         )
+
+    @classmethod
+    def _extra_from_runs(cls, runs) -> dict:
+        """The constructor arguments a subclass adds (its own networks and settings, read from the losses)."""
+        return {}
 
     def _pairs(self, loss) -> list:
         """(stacked network, the loss module's matching params, twin count) for every network."""
@@ -262,11 +277,10 @@ class StackedIQL:
         g = (2.0 / B) * err  # d loss / d q_j
         return loss, v_all[:, B:], mlp_backward(saved, g.reshape(K * self.n_q, B, 1))
 
-    def _actor_phase(self, actor, q_target, sa, obs, u, logdet, mask, v_actor):
-        """Advantage-weighted (IQL) or plain (BC) negative log-likelihood, masked mean per run:
-        (loss [K], mean -log pi over all rows [K], actor gradients)."""
-        K, B = obs.shape[:2]
-        out, saved = mlp_forward(actor, self.dtypes["actor"], obs, keep=True)
+    def _log_prob(self, actor, obs, u, logdet, keep: bool = True):
+        """The TanhNormal log-likelihood ``[K, B]`` of the dataset actions (a Normal log-density of
+        their pre-image ``u`` minus the log-det) and what :meth:`_log_prob_backward` needs."""
+        out, saved = mlp_forward(actor, self.dtypes["actor"], obs, keep=keep)
         A = u.shape[-1]
         loc, raw = out[..., :A], out[..., A:]
         pre = raw + self.scale_bias
@@ -274,6 +288,21 @@ class StackedIQL:
         scale = s0.clamp_min(self.scale_lb)
         z = (u - loc) / scale
         log_prob = (-0.5 * z.square() - scale.log() - self.half_log_2pi).sum(-1) - logdet
+        return log_prob, (saved, z, scale, s0, pre)
+
+    def _log_prob_backward(self, ctx, c: Tensor) -> list[Tensor]:
+        """Actor gradients of ``-sum(c * log_prob)`` (``c [K, B, 1]``), through ``z = (u - loc) / scale``
+        and the scale mapping."""
+        saved, z, scale, s0, pre = ctx
+        d_loc = -c * z / scale
+        d_scale = -c * (z.square() - 1.0) / scale
+        d_raw = torch.where(s0 >= self.scale_lb, d_scale * torch.sigmoid(pre), 0.0)
+        return mlp_backward(saved, torch.cat([d_loc, d_raw], -1))
+
+    def _actor_phase(self, actor, q_target, sa, obs, u, logdet, mask, v_actor):
+        """Advantage-weighted (IQL) or plain (BC) negative log-likelihood, masked mean per run:
+        (loss [K], mean -log pi over all rows [K], actor gradients)."""
+        log_prob, ctx = self._log_prob(actor, obs, u, logdet)
         m = mask.to(log_prob.dtype)
         denom = m.sum(-1, keepdim=True).clamp_min(torch.finfo(log_prob.dtype).tiny)
         if v_actor is None:
@@ -283,11 +312,7 @@ class StackedIQL:
             wm = torch.exp((tq - v_actor) * self.beta).clamp_max(MAX_WEIGHT) * m
         loss = -(wm * log_prob).sum(-1) / denom.squeeze(-1)
         # d loss / d log_prob = -wm / denom; then through z = (u - loc) / scale and the scale mapping
-        c = (wm / denom).unsqueeze(-1)
-        d_loc = -c * z / scale
-        d_scale = -c * (z.square() - 1.0) / scale
-        d_raw = torch.where(s0 >= self.scale_lb, d_scale * torch.sigmoid(pre), 0.0)
-        grads = mlp_backward(saved, torch.cat([d_loc, d_raw], -1))
+        grads = self._log_prob_backward(ctx, (wm / denom).unsqueeze(-1))
         return loss, -log_prob.mean(-1), grads
 
     def _eager_phases(self) -> dict:
@@ -438,6 +463,250 @@ class StackedIQL:
             f += nq * mlp_flops(qw, batch_size, backward=True)  # Q step
             f += nq * mlp_flops(qw, batch_size)  # target twin Q on the actor batch
         return f
+
+
+def _on(ts, device) -> list[Tensor]:
+    return [t.to(device) for t in ts]
+
+
+class StackedFISOR(StackedIQL):
+    """K FISOR-style runs (:class:`~fanav_trl.learn.feasibility.FeasibilityIQLLoss`) updated together.
+
+    IQL's V and twin Q phases, then the feasibility critics on the same critic batch -- ``V_h`` by the
+    reversed expectile toward ``max_j Q_h_target_j(s, a)``, the twin ``Q_h`` toward the HJ target
+    ``h`` (terminated) or ``(1 - gamma) h + gamma max(h, V_h(s'))`` with ``V_h`` after its step --
+    the soft update of both target twins, and the actor on its batch with FISOR's piecewise weights
+    (:func:`~fanav_trl.learn.feasibility.feasibility_weights` of ``V_h``, ``max_j Q_h_target_j`` and
+    ``min_j Q_target_j - V``). ``V_h`` runs once after its step on ``cat(s', s_actor)`` (the HJ target
+    and the actor's branch), as V does for the TD target and the baseline. The batches need the cost
+    column (:class:`~fanav_trl.learn.fused.FusedData` of rows with ``("next", "collision")``).
+    """
+
+    def __init__(self, actor_params, value_params, q_params, target_q_params, *, fvalue_params, fq_params,
+                 target_fq_params, feasibility_expectile: float, feasibility_temperature: float,
+                 feasibility_max_weight: float, cost_scale: float, **kw):  # fmt: skip
+        self.tau_h, self.beta_h = float(feasibility_expectile), float(feasibility_temperature)
+        self.max_w_h, self.cost_scale = float(feasibility_max_weight), float(cost_scale)
+        super().__init__(actor_params, value_params, q_params, target_q_params, **kw)
+        self.value_h = _on(stack_linear(fvalue_params, None), self.device)
+        self.q_h = _on(stack_linear(fq_params, self.n_q), self.device)
+        self.q_h_target = _on(stack_linear(target_fq_params, self.n_q), self.device)
+        lr = self.opt["value"].param_groups[0]["lr"]
+        self.opt["feasibility_value"] = _adam(self.value_h, lr)
+        self.opt["feasibility_qvalue"] = _adam(self.q_h, lr)
+        self.dtypes["value_h"] = layer_dtypes(self.value_h, self.lowp_dtype, self.device)
+        self.dtypes["q_h"] = layer_dtypes(self.q_h, self.lowp_dtype, self.device)
+        for name in ("loss_feasibility_value", "loss_feasibility_qvalue"):
+            self.first_bad[name] = torch.zeros(self.K, dtype=torch.int64, device=self.device)
+
+    @classmethod
+    def _extra_from_runs(cls, runs) -> dict:
+        loss = runs[0].loss
+        return dict(
+            fvalue_params=[flat_params(r.loss.feasibility_value_network_params) for r in runs],
+            fq_params=[flat_params(r.loss.feasibility_qvalue_network_params) for r in runs],
+            target_fq_params=[flat_params(r.loss.target_feasibility_qvalue_network_params) for r in runs],
+            feasibility_expectile=loss.feasibility_expectile,
+            feasibility_temperature=loss.feasibility_temperature,
+            feasibility_max_weight=loss.feasibility_max_weight,
+            cost_scale=loss.cost_scale,
+        )
+
+    def _pairs(self, loss) -> list:
+        return super()._pairs(loss) + [
+            (self.value_h, loss.feasibility_value_network_params, None),
+            (self.q_h, loss.feasibility_qvalue_network_params, self.n_q),
+            (self.q_h_target, loss.target_feasibility_qvalue_network_params, self.n_q),
+        ]
+
+    def _max_q(self, q_params, sa: Tensor) -> Tensor:
+        K, B = sa.shape[:2]
+        out, _ = mlp_forward(q_params, self.dtypes["q_h"], self._q_in(sa))
+        return out.view(K, self.n_q, B).amax(1)
+
+    def _feasibility_value_phase(self, value_h, q_h_target, sa, obs):
+        """Reversed expectile of ``V_h(s)`` toward ``max_j Q_h_target_j(s, a)``: (loss [K], V_h gradients)."""
+        K, B = obs.shape[:2]
+        tq = self._max_q(q_h_target, sa)
+        v, saved = mlp_forward(value_h, self.dtypes["value_h"], obs, keep=True)
+        diff = tq - v.view(K, B)
+        w = torch.where(diff < 0, self.tau_h, 1.0 - self.tau_h)
+        loss = (w * diff.square()).mean(-1)
+        return loss, mlp_backward(saved, ((-2.0 / B) * w * diff).unsqueeze(-1))
+
+    def _feasibility_qvalue_phase(self, value_h, q_h, sa, obs_after_v, cost, not_term):
+        """Each twin ``Q_h`` toward the HJ target, summed over twins: (loss [K], V_h on the actor rows, Q_h
+        gradients). ``obs_after_v = cat(s', s_actor)`` goes through ``V_h`` once."""
+        K, B = sa.shape[:2]
+        v_all, _ = mlp_forward(value_h, self.dtypes["value_h"], obs_after_v)
+        v_all = v_all.view(K, -1)
+        h = torch.where(cost > 0, self.cost_scale, -1.0)
+        target = torch.where(not_term > 0, (1.0 - self.gamma) * h + self.gamma * torch.maximum(h, v_all[:, :B]), h)
+        qv, saved = mlp_forward(q_h, self.dtypes["q_h"], self._q_in(sa), keep=True)
+        err = qv.view(K, self.n_q, B) - target.unsqueeze(1)
+        loss = err.square().mean(-1).sum(1)
+        return loss, v_all[:, B:], mlp_backward(saved, ((2.0 / B) * err).reshape(K * self.n_q, B, 1))
+
+    def _fisor_actor_phase(self, actor, q_target, q_h_target, sa, obs, u, logdet, v_actor, vh_actor):
+        """FISOR's weighted negative log-likelihood, mean over the rows: (loss [K], mean -log pi [K],
+        infeasible share [K], actor gradients)."""
+        B = obs.shape[1]
+        w, infeasible = feasibility_weights(
+            vh_actor, self._max_q(q_h_target, sa), self._min_q(q_target, sa) - v_actor, temperature=self.beta,
+            feasibility_temperature=self.beta_h, feasibility_max_weight=self.max_w_h,
+        )  # fmt: skip
+        log_prob, ctx = self._log_prob(actor, obs, u, logdet)
+        loss = -(w * log_prob).mean(-1)
+        grads = self._log_prob_backward(ctx, (w / B).unsqueeze(-1))
+        return loss, -log_prob.mean(-1), infeasible.float().mean(-1), grads
+
+    def _eager_phases(self) -> dict:
+        return {
+            **super()._eager_phases(),
+            "feasibility_value": self._feasibility_value_phase,
+            "feasibility_qvalue": self._feasibility_qvalue_phase,
+            "fisor_actor": self._fisor_actor_phase,
+        }
+
+    def step(self, mix: Batch | None, act: Batch | None) -> dict[str, Tensor]:
+        """V, Q, V_h, Q_h steps on ``mix``, the soft update of both target twins, the actor on ``act``."""
+        if mix is None or mix.cost is None:
+            raise ValueError("the FISOR-style update needs a critic batch with the cost column (rows with "
+                             "('next', 'collision'); see FusedData)")  # fmt: skip
+        self.step_count += 1
+        act = mix if act is None else act
+        lv, gv = self._run_phase("value", self.value, self.q_target, mix.sa, mix.obs)
+        self._adam_step("value", gv)
+        both = torch.cat([mix.next_obs, act.obs], 1)
+        lq, v_actor, gq = self._run_phase("qvalue", self.value, self.q, mix.sa, both, mix.reward, mix.not_term)
+        self._adam_step("qvalue", gq)
+        lvh, gvh = self._run_phase("feasibility_value", self.value_h, self.q_h_target, mix.sa, mix.obs)
+        self._adam_step("feasibility_value", gvh)
+        lqh, vh_actor, gqh = self._run_phase(
+            "feasibility_qvalue", self.value_h, self.q_h, mix.sa, both, mix.cost, mix.not_term
+        )
+        self._adam_step("feasibility_qvalue", gqh)
+        torch._foreach_lerp_(self.q_target + self.q_h_target, self.q + self.q_h, self.tau)
+        la, ent, infeasible, ga = self._run_phase(
+            "fisor_actor", self.actor, self.q_target, self.q_h_target, act.sa, act.obs, act.u, act.logdet,
+            v_actor, vh_actor,
+        )  # fmt: skip
+        self._adam_step("actor", ga)
+        if self.device.type == "cpu" and int(self.step_count) % DENORMAL_FLUSH_EVERY == 0:
+            self.flush_denormal_moments()
+        out = {"loss_value": lv, "loss_qvalue": lq, "loss_feasibility_value": lvh, "loss_feasibility_qvalue": lqh,
+               "loss_actor": la}  # fmt: skip
+        for name, value in out.items():
+            self._track(name, value)
+        out["entropy"], out["infeasible_share"] = ent, infeasible
+        return out
+
+    def flops_per_step(self, batch_size: int) -> int:
+        return 2 * super().flops_per_step(batch_size) - self._actor_flops(batch_size)
+
+    def _actor_flops(self, batch_size: int) -> int:
+        aw = [self.actor[0].shape[1]] + [w.shape[2] for w in self.actor[::2]]
+        return self.K * mlp_flops(aw, batch_size, backward=True)
+
+
+class StackedDWBC(StackedIQL):
+    """K DWBC runs (:class:`~fanav_trl.learn.dwbc.DWBCLoss`) updated together, on the critic batch
+    (half D_exp, half D_col rows).
+
+    The discriminator step (cross-entropy of ``d = clip(sigmoid(f(s, a, log pi)), 0.1, 0.9)`` with the
+    expert rows as positives; ``log pi`` of the current actor, a constant), then the actor step on the
+    same rows with :func:`~fanav_trl.learn.dwbc.dwbc_weights` of the stepped discriminator: the mean of
+    ``-w log pi`` over the expert rows plus that over the other rows. The clip passes no gradient
+    outside ``[0.1, 0.9]``, as ``torch.clamp`` does.
+    """
+
+    def __init__(self, actor_params, *, disc_params, alpha: float, eta: float, pu_learning: bool,
+                 discriminator_lr: float, **kw):  # fmt: skip
+        self.alpha, self.eta, self.pu_learning = float(alpha), float(eta), bool(pu_learning)
+        super().__init__(actor_params, **kw)
+        self.disc = _on(stack_linear(disc_params, None), self.device)
+        self.opt["discriminator"] = _adam(self.disc, float(discriminator_lr))
+        self.dtypes["disc"] = layer_dtypes(self.disc, self.lowp_dtype, self.device)
+        self.first_bad["loss_discriminator"] = torch.zeros(self.K, dtype=torch.int64, device=self.device)
+
+    @classmethod
+    def _extra_from_runs(cls, runs) -> dict:
+        loss = runs[0].loss
+        return dict(
+            disc_params=[flat_params(r.loss.discriminator_network_params) for r in runs],
+            alpha=loss.alpha,
+            eta=loss.eta,
+            pu_learning=loss.pu_learning,
+            discriminator_lr=runs[0].optim["discriminator"].param_groups[0]["lr"],
+        )
+
+    def _pairs(self, loss) -> list:
+        return super()._pairs(loss) + [(self.disc, loss.discriminator_network_params, None)]
+
+    def _discriminate(self, disc, sa, log_prob, keep: bool = False):
+        """(``sigmoid`` of the logit, ``d`` clipped to ``D_CLIP``, saved) on ``cat(s, a, log pi)``."""
+        logit, saved = mlp_forward(disc, self.dtypes["disc"], torch.cat([sa, log_prob.unsqueeze(-1)], -1), keep=keep)
+        sig = torch.sigmoid(logit.squeeze(-1))
+        return sig, sig.clamp(*D_CLIP), saved
+
+    @staticmethod
+    def _set_means(is_exp: Tensor, dtype) -> tuple[Tensor, Tensor]:
+        """Per-row factors of the expert-set and other-set means (``1 / n`` on the set's rows, else 0)."""
+        e = is_exp.to(dtype)
+        o = 1.0 - e
+        tiny = torch.finfo(dtype).tiny
+        return e / e.sum(-1, keepdim=True).clamp_min(tiny), o / o.sum(-1, keepdim=True).clamp_min(tiny)
+
+    def _discriminator_phase(self, actor, disc, sa, obs, u, logdet, is_exp):
+        """Cross-entropy of the discriminator: (loss [K], discriminator gradients)."""
+        log_prob, _ = self._log_prob(actor, obs, u, logdet, keep=False)
+        sig, d, saved = self._discriminate(disc, sa, log_prob, keep=True)
+        me, mo = self._set_means(is_exp, d.dtype)
+        if self.pu_learning:
+            pos, d_pos = self.eta * (torch.log(1.0 - d) - torch.log(d)), -self.eta / (d * (1.0 - d))
+        else:
+            pos, d_pos = -torch.log(d), -1.0 / d
+        neg, d_neg = -torch.log(1.0 - d), 1.0 / (1.0 - d)
+        loss = (me * pos).sum(-1) + (mo * neg).sum(-1)
+        inside = (sig >= D_CLIP[0]) & (sig <= D_CLIP[1])
+        g = torch.where(inside, (me * d_pos + mo * d_neg) * sig * (1.0 - sig), 0.0)
+        return loss, mlp_backward(saved, g.unsqueeze(-1))
+
+    def _dwbc_actor_phase(self, actor, disc, sa, obs, u, logdet, is_exp):
+        """``mean_exp(-w log pi) + mean_col(-w log pi)``: (loss [K], mean -log pi [K], actor gradients)."""
+        log_prob, ctx = self._log_prob(actor, obs, u, logdet)
+        _, d, _ = self._discriminate(disc, sa, log_prob)
+        me, mo = self._set_means(is_exp, d.dtype)
+        c = dwbc_weights(d, is_exp, alpha=self.alpha, eta=self.eta) * (me + mo)
+        loss = -(c * log_prob).sum(-1)
+        return loss, -log_prob.mean(-1), self._log_prob_backward(ctx, c.unsqueeze(-1))
+
+    def _eager_phases(self) -> dict:
+        return {"discriminator": self._discriminator_phase, "dwbc_actor": self._dwbc_actor_phase}
+
+    def step(self, mix: Batch | None, act: Batch | None) -> dict[str, Tensor]:
+        """The discriminator step, then the actor step, both on ``mix`` (``act`` must be None)."""
+        if mix is None or act is not None:
+            raise ValueError("the DWBC update takes one batch (the critic batch, actor_data='critic') and no "
+                             "actor batch")  # fmt: skip
+        self.step_count += 1
+        args = (mix.sa, mix.obs, mix.u, mix.logdet, mix.is_exp)
+        ld, gd = self._run_phase("discriminator", self.actor, self.disc, *args)
+        self._adam_step("discriminator", gd)
+        la, ent, ga = self._run_phase("dwbc_actor", self.actor, self.disc, *args)
+        self._adam_step("actor", ga)
+        if self.device.type == "cpu" and int(self.step_count) % DENORMAL_FLUSH_EVERY == 0:
+            self.flush_denormal_moments()
+        self._track("loss_discriminator", ld)
+        self._track("loss_actor", la)
+        return {"loss_discriminator": ld, "loss_actor": la, "entropy": ent}
+
+    def flops_per_step(self, batch_size: int) -> int:
+        aw = [self.actor[0].shape[1]] + [w.shape[2] for w in self.actor[::2]]
+        dw = [self.disc[0].shape[1]] + [w.shape[2] for w in self.disc[::2]]
+        actor = self.K * (mlp_flops(aw, batch_size) + mlp_flops(aw, batch_size, backward=True))
+        return actor + self.K * (mlp_flops(dw, batch_size, backward=True) + mlp_flops(dw, batch_size))
+
 
 
 def _scale_mapping(actor) -> dict:

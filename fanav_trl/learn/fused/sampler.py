@@ -12,7 +12,15 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from fanav_trl.keys import ACTION, IS_EXP, NEXT_OBSERVATION, NEXT_REWARD, NEXT_TERMINATED, OBSERVATION
+from fanav_trl.keys import (
+    ACTION,
+    IS_EXP,
+    NEXT_COLLISION,
+    NEXT_OBSERVATION,
+    NEXT_REWARD,
+    NEXT_TERMINATED,
+    OBSERVATION,
+)
 from fanav_trl.learn.methods import METHODS
 
 __all__ = ["Batch", "FusedData", "stack_batches", "StackedSampler", "run_ratios"]
@@ -30,16 +38,19 @@ class Batch:
     reward: Tensor  # scaled reward [K, B]
     not_term: Tensor  # 1 - terminated [K, B]
     is_exp: Tensor  # bool [K, B]
+    cost: Tensor | None = None  # 1.0 where the transition collides (("next", "collision")), else 0.0 [K, B]
 
 
 class FusedData:
     """All training rows (D_exp first, then D_col) in one float32 ``[N, F]`` tensor on ``device``.
 
     Row layout: ``observation (D) | action (A) | u (A) | logdet (1) | next observation (D) | reward (1) |
-    1 - terminated (1)``. Actions are clamped to ``[a_lo, a_hi]`` (the training margin inside the
-    robot's bounds) and rewards multiplied by ``reward_scale`` once here, as the reference update does
-    per batch; ``u = atanh((a - mid) / half)`` and ``logdet = sum(2 (log 2 - u - softplus(-2 u)) +
-    log half)`` are the TanhNormal quantities of that action for bounds ``[low, high]``.
+    1 - terminated (1) [| cost (1)]``; the cost column (1.0 on a colliding transition) is there when
+    every part holds ``("next", "collision")`` (the feasibility critic of ``fisor`` reads it).
+    Actions are clamped to ``[a_lo, a_hi]`` (the training margin inside the robot's bounds) and rewards
+    multiplied by ``reward_scale`` once here, as the reference update does per batch;
+    ``u = atanh((a - mid) / half)`` and ``logdet = sum(2 (log 2 - u - softplus(-2 u)) + log half)`` are
+    the TanhNormal quantities of that action for bounds ``[low, high]``.
     """
 
     def __init__(self, exp, col, *, low, high, a_lo, a_hi, reward_scale: float = 1.0, device="cpu"):
@@ -51,6 +62,8 @@ class FusedData:
         nxt = torch.cat([p.get(NEXT_OBSERVATION) for p in parts], 0).float()
         rew = torch.cat([p.get(NEXT_REWARD).reshape(-1, 1) for p in parts], 0).float()
         term = torch.cat([p.get(NEXT_TERMINATED).reshape(-1, 1) for p in parts], 0)
+        self.has_cost = all(NEXT_COLLISION in p.keys(True, True) for p in parts)
+        cost = [(p.get(NEXT_COLLISION).reshape(-1, 1).float() > 0).float() for p in parts] if self.has_cost else []
         low, high = (torch.as_tensor(x, dtype=torch.float32).to(here) for x in (low, high))
         a_lo, a_hi = (torch.as_tensor(x, dtype=torch.float32).to(here) for x in (a_lo, a_hi))
         act = torch.clamp(act, a_lo, a_hi)
@@ -63,7 +76,10 @@ class FusedData:
         self.obs_dim, self.act_dim = obs.shape[-1], act.shape[-1]
         self.n_exp = exp.shape[0]
         self.n_col = obs.shape[0] - self.n_exp
-        self.rows = torch.cat([obs, act, u, ladj.sum(-1, keepdim=True), nxt, rew, 1.0 - term.to(here).float()], -1)
+        cols = [obs, act, u, ladj.sum(-1, keepdim=True), nxt, rew, 1.0 - term.to(here).float()]
+        if self.has_cost:
+            cols.append(torch.cat(cost, 0).to(here))
+        self.rows = torch.cat(cols, -1)
         self.rows = self.rows.contiguous().to(self.device)
 
     @classmethod
@@ -97,7 +113,8 @@ class FusedData:
         logdet = g[..., o + A]
         o = o + A + 1
         nxt = g[..., o : o + D]
-        return Batch(sa, obs, u, logdet, nxt, g[..., o + D], g[..., o + D + 1], is_exp)
+        cost = g[..., o + D + 2] if self.has_cost else None
+        return Batch(sa, obs, u, logdet, nxt, g[..., o + D], g[..., o + D + 1], is_exp, cost)
 
     def from_tensordict(self, td, *, low, high) -> Batch:
         """A :class:`Batch` ``[1, B]`` from an already prepared TensorDict batch (tests, reference checks)."""
@@ -108,8 +125,11 @@ class FusedData:
 
 def stack_batches(batches: Sequence[Batch]) -> Batch:
     """K single-run batches ``[1, B]`` -> one ``[K, B]`` batch (tests, reference checks)."""
-    fields = Batch.__dataclass_fields__
-    return Batch(**{f: torch.cat([getattr(b, f) for b in batches], 0) for f in fields})
+    def cat(f):
+        parts = [getattr(b, f) for b in batches]
+        return None if any(p is None for p in parts) else torch.cat(parts, 0)
+
+    return Batch(**{f: cat(f) for f in Batch.__dataclass_fields__})
 
 
 class StackedSampler:
