@@ -23,6 +23,10 @@ ReLU MLPs, batch 256, twin Q), and each includes its own batch sampling:
 (d)  d3rlpy's IQL (``fit`` on the same rows) if d3rlpy is importable, else the reason it is skipped.
 (e)  K IQL-CA runs (the first K of ``ks``) through ``torch.func.stack_module_state`` +
      ``vmap(grad(functional_call))``, with autograd instead of the fused update's hand-written phases.
+(f)  with ``peers=1``: K FISOR-style and K DWBC runs (the first K of ``ks``), through their TorchRL
+     reference losses one run after another (:class:`ReferenceEngine`, what ``fused=False`` does) and
+     through their fused phase sets (:class:`~fanav_trl.learn.fused.StackedFISOR`,
+     :class:`~fanav_trl.learn.fused.StackedDWBC`).
 
 Each row is measured in ``rounds`` short rounds of ``seconds`` each, interleaved with the other rows
 (so load changes on a shared machine hit all rows alike); the median round is reported, as
@@ -89,6 +93,7 @@ class Options:
     ks: list[int] = field(default_factory=lambda: [5, 20])  # stacked run counts
     compile: bool = False  # also time the torch.compile variants
     d3rlpy_steps: int = 300
+    peers: bool = False  # also time the FISOR-style and DWBC rows (f)
 
 
 def parse(argv):
@@ -216,6 +221,21 @@ def fused_protocol(data, device, precision, compile_=False, seeds=5):
 
     step.engines = [eng for eng, _ in parts]  # for bench/train_profile.py
     return step, len(iql) + len(bc), sum(eng.flops_per_step(BATCH) for eng, _ in parts)
+
+
+def peer_stack(data, device, method, k, precision=None, compile_=False):
+    """K runs of a peer method: ``precision=None`` through ReferenceEngine, else through its fused phase set."""
+    cfgs = [TrainConfig(method=method, seed=i, progress=False, device=str(device)) for i in range(k)]
+    runs = [Run(c, data, device) for c in cfgs]
+    eng = F.StackedIQL.from_runs(runs, precision=precision or "fp32", compile=compile_)
+    if precision is None:
+        return ReferenceEngine(runs).step, k, eng.flops_per_step(BATCH)
+    sampler = F.StackedSampler.from_runs(runs, F.FusedData.from_run(runs[0]))
+
+    def step():
+        return eng.step(*sampler.sample())
+
+    return step, k, eng.flops_per_step(BATCH)
 
 
 def vmap_stack(data, device, k):
@@ -432,6 +452,12 @@ def main(argv=None):
         rows[f"(c)  protocol 15 IQL + 5 BC, {p}"] = fused_protocol(data, device, p)
     for k in o["ks"][:1]:
         rows[f"(e)  K={k} torch.func vmap(grad), fp32"] = vmap_stack(data, device, k)
+    if o["peers"]:
+        for k in o["ks"][:1]:
+            for method, label in (("fisor", "FISOR-style"), ("dwbc", "DWBC")):
+                rows[f"(f)  K={k} {label}, reference"] = peer_stack(data, device, method, k)
+                for p in precisions:
+                    rows[f"(f)  K={k} {label}, fused {p}"] = peer_stack(data, device, method, k, p)
     compile_notes = []
     if o["compile"]:  # compiled variants of the single run and of the largest stack
         for k, p in [(1, "fp32")] + [(1, "bf16"), (max(o["ks"], default=1), "bf16"), ("protocol", "bf16")] * bf16_ok:
