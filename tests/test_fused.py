@@ -193,6 +193,59 @@ def test_compiled_step_equals_eager_step(data, precision):
 
 
 @pytest.mark.parametrize("method", ["fisor", "dwbc"])
+def test_vectorised_peer_stack_equals_separate_runs(data, method):
+    """Two stacked FISOR-style / DWBC runs == the two single-run updates on the same batches."""
+    cfgs = [TrainConfig(method=method, seed=s, **SMALL) for s in (0, 1)]
+    runs = [Run(c, data, torch.device("cpu")) for c in cfgs]
+    stack = StackedIQL.from_runs(runs)
+    singles = [StackedIQL.from_runs([r]) for r in runs]
+    sampler = StackedSampler.from_runs(runs, FusedData.from_run(runs[0]))
+    for _ in range(3):
+        mix, act = sampler.sample()
+        out = stack.step(mix, act)
+        for k, eng in enumerate(singles):
+            one = eng.step(stack_batches([_slice(mix, k)]), None if act is None else stack_batches([_slice(act, k)]))
+            for name in one:
+                assert one[name][0].item() == pytest.approx(out[name][k].item(), rel=1e-5, abs=1e-6), name
+    for k, eng in enumerate(singles):
+        a, b = Run(cfgs[k], data, torch.device("cpu")), Run(cfgs[k], data, torch.device("cpu"))
+        stack.write_back(k, a.loss)
+        eng.write_back(0, b.loss)
+        assert _max_diff(_params(a), _params(b)) < 1e-6
+        for name in set(stack.opt) - {"actor"}:  # the method's own optimizers: run k's slice of the stacked state
+            sa, sb = stack.state_dict(k)[name], eng.state_dict(0)[name]
+            assert all(torch.allclose(x, y, atol=1e-9) for x, y in zip(sa["exp_avg_sq"], sb["exp_avg_sq"])), name
+
+
+def test_dwbc_clip_and_pu_learning_equal_the_reference():
+    """DWBC with the positive-unlabeled loss and a discriminator pushed to its clip bound on some rows:
+    the fused gradients (zero where the clip holds) == autograd through DWBCLoss."""
+    data = {"exp": synthetic_rows(120, "exp", seed=0), "col": synthetic_rows(30, "col", seed=1, first_episode=1000)}
+    cfg = TrainConfig(method="dwbc", dwbc_pu_learning=True, **SMALL)
+    ref = Run(cfg, data, torch.device("cpu"))
+    with torch.no_grad():  # the logit's bias near the upper clip: sigmoid(2.2) = 0.900, the rows spread around it
+        ref.loss.discriminator_network_params.flatten_keys()["module.4.bias"].fill_(2.2)
+    eng = StackedIQL.from_runs([ref])
+    store = FusedData.from_run(ref)
+    fused_run = Run(cfg, data, torch.device("cpu"))
+    lo, hi = cfg.action_low, cfg.action_high
+    clipped = []
+    for _ in range(4):
+        mix = ref.prep(ref.critic_rb.sample())
+        b = store.from_tensordict(mix, low=lo, high=hi)
+        with torch.no_grad():
+            sig, _, _ = eng._discriminate(eng.disc, b.sa, eng._log_prob(eng.actor, b.obs, b.u, b.logdet, keep=False)[0])
+        clipped.append(float((sig > 0.9).float().mean()))
+        want = _reference_step(ref, mix, None)
+        got = eng.step(b, None)
+        for k, v in want.items():
+            assert float(got[k][0]) == pytest.approx(v, rel=1e-5, abs=1e-6), k
+    eng.write_back(0, fused_run.loss)
+    assert _max_diff(_params(ref), _params(fused_run)) < 2e-6
+    assert min(clipped) > 0.0 and min(clipped) < 1.0, clipped  # rows on both sides of the clip, in later steps
+
+
+@pytest.mark.parametrize("method", ["fisor", "dwbc"])
 def test_compiled_peer_phase_sets_equal_eager(data, method):
     """torch.compile of the FISOR-style and DWBC phases == their eager phases (fp32; the full preset compiles)."""
     cfgs = [TrainConfig(method=method, seed=s, **dict(SMALL, hidden=(64, 64))) for s in (0, 1)]
@@ -225,6 +278,14 @@ def test_fisor_update_needs_the_cost_column(data):
     store = FusedData(no_cost["exp"], no_cost["col"], low=cfg.action_low, high=cfg.action_high, a_lo=run.a_lo,
                       a_hi=run.a_hi)  # fmt: skip
     assert not store.has_cost and FusedData.from_run(run).has_cost
+    with pytest.raises(ValueError, match="collision") as err:
+        FusedData(no_cost["exp"], no_cost["col"], low=cfg.action_low, high=cfg.action_high, a_lo=run.a_lo,
+                  a_hi=run.a_hi, with_cost=True)  # fmt: skip
+    assert "\n" not in str(err.value)
+    # the other phase sets keep their row layout: obs | action | u | logdet | next obs | reward | 1 - terminated
+    iql = Run(TrainConfig(method="iql_ca", **SMALL), data, torch.device("cpu"))
+    assert FusedData.from_run(iql).rows.shape[1] == 2 * iql.obs_dim + 2 * 2 + 3
+    assert FusedData.from_run(run).rows.shape[1] == 2 * iql.obs_dim + 2 * 2 + 4
     mix, act = StackedSampler.from_runs([run], store).sample()
     with pytest.raises(ValueError, match="cost column") as err:
         eng.step(mix, act)
@@ -427,12 +488,13 @@ def test_stack_of_all_methods_and_refusals(tmp_path, data):
     assert "loss_qvalue" not in res[-1].history[-1] and res[0].history[-1]["stack_size"] == 6.0
     assert res[2].history[-1]["col_rows"] == 0.0  # iql_so: D_exp only
     assert "loss_feasibility_value" in res[6].history[-1] and "loss_discriminator" in res[8].history[-1]
-    # fisor and dwbc form stacks of their own (2 runs each), seeds 0 and 1 apart
+    # fisor and dwbc form stacks of their own (2 runs each); each member reaches what it reaches alone
     assert res[6].history[-1]["stack_size"] == res[8].history[-1]["stack_size"] == 2.0
-    for i in (6, 8):
+    for i in (7, 9):
+        alone = train(dataclasses.replace(cfgs[i], run_dir=str(tmp_path / f"alone_{i}"), fused=True), data)
         sa = torch.load(res[i].actor_path, weights_only=True)["state_dict"]
-        sb = torch.load(res[i + 1].actor_path, weights_only=True)["state_dict"]
-        assert not all(torch.equal(sa[k], sb[k]) for k in sa), cfgs[i].method
+        sb = torch.load(alone.actor_path, weights_only=True)["state_dict"]
+        assert max((sa[k] - sb[k]).abs().max().item() for k in sa) < 1e-4, cfgs[i].method
     runs = [Run(c, data, torch.device("cpu")) for c in cfgs[6:10]]
     with pytest.raises(ValueError, match="cannot share a stack") as err:  # fisor and dwbc runs in one stack
         StackedIQL.from_runs(runs)

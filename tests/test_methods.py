@@ -96,7 +96,7 @@ def test_spec_refusals():
 
 @pytest.mark.parametrize("method", ["fisor", "dwbc"])
 def test_the_peer_methods_train_with_both_engines(tmp_path, data, method):
-    """Both engines train the peer methods, log the same losses and checkpoint the same networks (the
+    """Both engines train the peer methods, log the same loss names and checkpoint the same networks (the
     fused phase sets equal the reference losses on the same batches: tests/test_fused.py)."""
     res = {}
     for fused in (False, True):

@@ -193,7 +193,7 @@ class StackedEngine:
             if fz is None:
                 raise ValueError(
                     f"the checkpoint of run {k} ({run.cfg.run_dir}) holds no fused state (written with "
-                    "fused=False); use another run_dir"
+                    "fused=False, or before its method had a fused phase set); use another run_dir"
                 )
             self.engine.load_params(k, run.loss)
             self.engine.load_run_state(k, fz["optim"])

@@ -74,6 +74,7 @@ __all__ = [
     "ACTOR_DATA",
     "ACTOR_MASKS",
     "FUSED_UPDATES",
+    "COST_PHASE_SETS",
     "MethodSpec",
     "METHODS",
     "register_method",
@@ -84,6 +85,7 @@ CRITIC_DATA = ("exp", "mixed", "union", "balanced")
 ACTOR_DATA = ("exp", "union", "critic")
 ACTOR_MASKS = ("exp", "all")
 FUSED_UPDATES = ("iql", "bc", "fisor", "dwbc")
+COST_PHASE_SETS = ("fisor",)  # fused phase sets that read the per-row cost (FusedData(with_cost=True))
 IQL_PHASES = ("value", "qvalue")
 
 

@@ -55,7 +55,7 @@ accumulation; master weights, biases, optimizer state, losses and targets stay f
 thin first/last layers of small stacks on a CPU (:func:`layer_dtypes`); :func:`check_precision`
 refuses it on a CPU without AVX512-BF16 / AMX-BF16.
 
-``compile=True`` wraps the three loss phases in ``torch.compile`` (eager fallback with a warning if
+``compile=True`` wraps the loss phases (IQL: three) in ``torch.compile`` (eager fallback with a warning if
 compilation fails): inductor fuses each layer's bias add, ReLU and cast to the next layer's dtype, and
 the gradient-side masks, casts and bias sums, into a few C++ loops around the batched matmuls.
 Compile is off by default in ``TrainConfig``: building the graphs takes 15-30 s on this 2-core

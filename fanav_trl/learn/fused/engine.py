@@ -1,5 +1,6 @@
-"""The stacked IQL / BC update of K runs (:class:`StackedIQL`): hand-written loss phases on the
-stacked MLPs of :mod:`.mlp`, one fused Adam per network, device-side non-finite tracking."""
+"""The stacked update of K runs: IQL / BC (:class:`StackedIQL`), FISOR-style (:class:`StackedFISOR`) and
+DWBC (:class:`StackedDWBC`); hand-written loss phases on the stacked MLPs of :mod:`.mlp`, one fused
+Adam per network, device-side non-finite tracking."""
 
 from __future__ import annotations
 
@@ -147,6 +148,11 @@ class StackedIQL:
                 "their own networks); stack them separately"
             )
         kind = kinds[0]
+        if kind in ("iql", "fisor") and cfg.num_qvalue_nets < 2:
+            raise ValueError(
+                f"the fused update stacks twin critics (num_qvalue_nets >= 2, got {cfg.num_qvalue_nets}); "
+                "use fused=False for a single Q net"
+            )
         engine_cls = {"iql": StackedIQL, "bc": StackedIQL, "fisor": StackedFISOR, "dwbc": StackedDWBC}[kind]
         if not issubclass(engine_cls, cls):
             raise ValueError(f"{cls.__name__}.from_runs cannot build the {kind!r} phase set; use StackedIQL.from_runs")

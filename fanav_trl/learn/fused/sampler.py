@@ -21,7 +21,7 @@ from fanav_trl.keys import (
     NEXT_TERMINATED,
     OBSERVATION,
 )
-from fanav_trl.learn.methods import METHODS
+from fanav_trl.learn.methods import COST_PHASE_SETS, METHODS
 
 __all__ = ["Batch", "FusedData", "stack_batches", "StackedSampler", "run_ratios"]
 
@@ -45,15 +45,17 @@ class FusedData:
     """All training rows (D_exp first, then D_col) in one float32 ``[N, F]`` tensor on ``device``.
 
     Row layout: ``observation (D) | action (A) | u (A) | logdet (1) | next observation (D) | reward (1) |
-    1 - terminated (1) [| cost (1)]``; the cost column (1.0 on a colliding transition) is there when
-    every part holds ``("next", "collision")`` (the feasibility critic of ``fisor`` reads it).
+    1 - terminated (1) [| cost (1)]``; the cost column (1.0 on a colliding transition, from
+    ``("next", "collision")``) only with ``with_cost=True`` (the phase sets of
+    :data:`~fanav_trl.learn.methods.COST_PHASE_SETS` read it), so the other stacks keep their layout.
     Actions are clamped to ``[a_lo, a_hi]`` (the training margin inside the robot's bounds) and rewards
     multiplied by ``reward_scale`` once here, as the reference update does per batch;
     ``u = atanh((a - mid) / half)`` and ``logdet = sum(2 (log 2 - u - softplus(-2 u)) + log half)`` are
     the TanhNormal quantities of that action for bounds ``[low, high]``.
     """
 
-    def __init__(self, exp, col, *, low, high, a_lo, a_hi, reward_scale: float = 1.0, device="cpu"):
+    def __init__(self, exp, col, *, low, high, a_lo, a_hi, reward_scale: float = 1.0, device="cpu",
+                 with_cost: bool = False):  # fmt: skip
         self.device = torch.device(device)
         parts = [exp] if col is None or col.shape[0] == 0 else [exp, col]
         obs = torch.cat([p.get(OBSERVATION) for p in parts], 0).float()
@@ -62,7 +64,9 @@ class FusedData:
         nxt = torch.cat([p.get(NEXT_OBSERVATION) for p in parts], 0).float()
         rew = torch.cat([p.get(NEXT_REWARD).reshape(-1, 1) for p in parts], 0).float()
         term = torch.cat([p.get(NEXT_TERMINATED).reshape(-1, 1) for p in parts], 0)
-        self.has_cost = all(NEXT_COLLISION in p.keys(True, True) for p in parts)
+        self.has_cost = bool(with_cost)
+        if self.has_cost and not all(NEXT_COLLISION in p.keys(True, True) for p in parts):
+            raise ValueError(f"with_cost=True needs {NEXT_COLLISION} in every row set; add the collision indicator")
         cost = [(p.get(NEXT_COLLISION).reshape(-1, 1).float() > 0).float() for p in parts] if self.has_cost else []
         low, high = (torch.as_tensor(x, dtype=torch.float32).to(here) for x in (low, high))
         a_lo, a_hi = (torch.as_tensor(x, dtype=torch.float32).to(here) for x in (a_lo, a_hi))
@@ -83,9 +87,12 @@ class FusedData:
         self.rows = self.rows.contiguous().to(self.device)
 
     @classmethod
-    def from_run(cls, run) -> FusedData:
-        """The storage of a :class:`fanav_trl.learn.run.Run` (its exp rows and training col rows)."""
+    def from_run(cls, run, with_cost: bool | None = None) -> FusedData:
+        """The storage of a :class:`fanav_trl.learn.run.Run` (its exp rows and training col rows);
+        ``with_cost=None``: the cost column iff the run's phase set reads it (``COST_PHASE_SETS``)."""
         cfg = run.cfg
+        if with_cost is None:
+            with_cost = METHODS[cfg.method].fused in COST_PHASE_SETS
         return cls(
             run.exp_td,
             run.col_td,
@@ -95,6 +102,7 @@ class FusedData:
             a_hi=run.a_hi.cpu(),
             reward_scale=cfg.reward_scale,
             device=run.device,
+            with_cost=with_cost,
         )
 
     def batch(self, idx: Tensor, is_exp: Tensor) -> Batch:
@@ -118,7 +126,8 @@ class FusedData:
 
     def from_tensordict(self, td, *, low, high) -> Batch:
         """A :class:`Batch` ``[1, B]`` from an already prepared TensorDict batch (tests, reference checks)."""
-        one = FusedData(td, None, low=low, high=high, a_lo=-math.inf, a_hi=math.inf, device=self.device)
+        one = FusedData(td, None, low=low, high=high, a_lo=-math.inf, a_hi=math.inf, device=self.device,
+                        with_cost=self.has_cost)  # fmt: skip
         is_exp = td.get(IS_EXP).reshape(1, -1).to(self.device)
         return one._split(one.rows.unsqueeze(0), is_exp)
 
