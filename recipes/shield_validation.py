@@ -20,7 +20,10 @@ evaluation trials stay untouched.
    robot-steps whose action the shield replaced).  ``selected.json``: per scorer, the eps of lowest
    Overall CR among those whose Overall SR is not below the actor's (none if no eps keeps it).
 2. **Ranking.**  From the actor's own validation rollouts, up to ``rank_states`` states per room with an
-   obstacle within ``near`` x 5 m (:func:`fanav_trl.diagnostics.near_obstacle`); at each, the actor's
+   obstacle within ``near`` x 5 m (:func:`fanav_trl.diagnostics.near_obstacle`; ``rank_from=near``) or
+   from the last ``rank_window`` steps before each of its collisions (``rank_from=pre_crash``,
+   :func:`fanav_trl.diagnostics.pre_crash_rows`: where its own action did lead to a crash, so most
+   such states are informative); at each, the actor's
    action and the shield's K candidates are each applied once and the actor then drives for
    ``rank_horizon`` steps (:func:`fanav_trl.diagnostics.ranking.branch_crashes`: batched
    :class:`~fanav_trl.sim.env.NavSim` s, robot (s, c) starts at state s's pose, velocity and goal): ground
@@ -55,7 +58,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fanav_trl.config import parse_config  # noqa: E402
-from fanav_trl.diagnostics import load_run, near_obstacle  # noqa: E402
+from fanav_trl.diagnostics import load_run, near_obstacle, pre_crash_rows  # noqa: E402
 from fanav_trl.diagnostics.ranking import (  # noqa: E402
     branch_crashes,
     paired_ranking_difference,
@@ -91,7 +94,9 @@ class Config:
     robot: str = "turtlebot"
     rank_states: int = 128  # states per room for the ranking check (0: skip it)
     rank_horizon: int = 15  # steps the actor drives after the candidate
-    near: float = 0.1  # an obstacle within near x 5 m: the states the ranking check uses
+    near: float = 0.1  # an obstacle within near x 5 m: the states the ranking check uses (rank_from=near)
+    rank_from: str = "near"  # "near" (near-obstacle states) | "pre_crash" (the steps before the actor's collisions)
+    rank_window: int = 10  # rank_from=pre_crash: that many steps before each collision, its own included
     out: str = "results/shield/run"
     seed: int = 0
     threads: int = 1  # torch threads, and the ranking check's ray-casting threads
@@ -101,6 +106,9 @@ def parse(argv: list[str]) -> Config:
     cfg = parse_config(Config, argv)
     if not cfg.risk and not cfg.iql_run:
         raise SystemExit("shield_validation.py: give risk=<risk_critic.pt> and/or iql_run=<IQL run folder>")
+    if cfg.rank_from not in ("near", "pre_crash") or cfg.rank_window < 1:
+        raise SystemExit(f"shield_validation.py: rank_from=near or rank_from=pre_crash with rank_window >= 1 "
+                         f"(got rank_from={cfg.rank_from!r}, rank_window={cfg.rank_window})")
     if cfg.candidates not in ("offsets", "policy") or (cfg.candidates == "policy" and not cfg.behaviour):
         raise SystemExit("shield_validation.py: candidates=offsets, or candidates=policy with behaviour=<actor.pt>")
     return cfg
@@ -176,6 +184,10 @@ def main(argv: list[str] | None = None) -> dict:
             results[room] = res
             if need_states:
                 states[room] = {k: torch.cat([s[k] for s in counted.states], 0) for k in counted.states[0]}
+                ep = res.episodes[room]
+                states[room]["_pre_crash"] = pre_crash_rows([s["obs"].shape[0] for s in counted.states],
+                                                            ep["steps"].reshape(-1), ep["collision"].reshape(-1),
+                                                            cfg.rank_window)  # fmt: skip
         per_room["Overall"] = {m: float(np.mean([per_room[r][m] for r in rooms])) for m in ("SR", "CR", "TR", "IR")}
         rows[lab] = per_room
         merged = {"rates": {r: results[r].rates[r] for r in rooms},
@@ -204,9 +216,10 @@ def main(argv: list[str] | None = None) -> dict:
     pooled: dict[str, tuple] = {}  # room -> (scorer -> score [S, C], crash [S, C])
     g = torch.Generator().manual_seed(cfg.seed)
     for room in rooms if cfg.rank_states > 0 else []:
-        st = states[room]
-        near = torch.nonzero(near_obstacle(st["obs"], cfg.near)).reshape(-1)
-        pick = near[torch.randperm(near.numel(), generator=g)[: cfg.rank_states]]
+        st = dict(states[room])
+        pre = st.pop("_pre_crash")
+        pool = pre if cfg.rank_from == "pre_crash" else torch.nonzero(near_obstacle(st["obs"], cfg.near)).reshape(-1)
+        pick = pool[torch.randperm(pool.numel(), generator=g)[: cfg.rank_states]]
         if pick.numel() == 0:
             ranking[room] = {"states": 0}
             continue
@@ -231,7 +244,9 @@ def main(argv: list[str] | None = None) -> dict:
                     seed=cfg.seed))) for m in ("pair_auc", "top1_safe")}
     if ranking:
         (out / "ranking.json").write_text(json.dumps(ranking, indent=1) + "\n")
-        md = ["**candidate ranking on validation states near obstacles (ground truth: branched rollouts, "
+        where = ("near obstacles" if cfg.rank_from == "near"
+                 else f"in the last {cfg.rank_window} steps before the actor's collisions")  # fmt: skip
+        md = [f"**candidate ranking on validation states {where} (ground truth: branched rollouts, "
               f"{cfg.rank_horizon} steps)**", "", "| room | scorer | states | mixed | pair_auc | top1_safe | "
               "random_safe | actor_safe |", "|---|---|---|---|---|---|---|---|"]
         for room, per in ranking.items():

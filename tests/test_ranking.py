@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from fanav_trl.diagnostics.ranking import branch_crashes, paired_ranking_difference, ranking_metrics, state_ranking
+from fanav_trl.diagnostics.ranking import (
+    branch_crashes,
+    paired_ranking_difference,
+    pre_crash_rows,
+    ranking_metrics,
+    state_ranking,
+)
 from fanav_trl.learn.models import make_actor
 
 LOW, HIGH = [0.0, -math.pi / 2], [0.5, math.pi / 2]
@@ -53,6 +59,38 @@ def test_branches_refuse_a_room_with_pedestrians():
     room = suite_rooms("dynamic")[0]
     with pytest.raises(ValueError, match="has pedestrians; branch_crashes rolls out static rooms only"):
         branch_crashes(actor, room, _states([[1.0, 1.0, 0.0]]), torch.zeros(1, 2, 2))
+
+
+def test_pre_crash_rows_are_the_steps_before_each_collision_of_a_real_rollout():
+    """A policy driving straight at full speed: most validation tasks of SEnv3 end against a wall, and the
+    Evaluator stops calling the policy on finished robots.  The rows pre_crash_rows picks are exactly the
+    crashed robots' last 3 states, in (step, robot) order: their poses are the trajectories' poses there."""
+    from fanav_trl.evaluate import Evaluator
+    from fanav_trl.shield import InterventionCounter
+
+    def straight(td):
+        td.set("action", torch.tensor([[0.5, 0.0]]).expand(td.batch_size[0], 2).clone())
+        return td
+
+    counted = InterventionCounter(straight, keep=True)
+    res = Evaluator(scenarios=["SEnv3"], trials=1, tasks=6, split="validation", max_steps=80)(counted)
+    ep = res.episodes["SEnv3"]
+    steps, coll = ep["steps"].reshape(-1), ep["collision"].reshape(-1)
+    sizes = [s["obs"].shape[0] for s in counted.states]
+    assert coll.sum() >= 2 and sizes[-1] < sizes[0]  # crashes, and finished robots were skipped
+    rows = pre_crash_rows(sizes, steps, coll, window=3)
+    assert rows.numel() == int(steps[coll].clamp_max(3).sum())
+    trajs = res.trajectories["SEnv3"]
+    want = [trajs[i][t] for t in range(len(sizes)) for i in range(len(steps))
+            if coll[i] and steps[i] - 3 <= t < steps[i]]  # fmt: skip
+    got = torch.cat([s["pose"] for s in counted.states])[rows]
+    assert torch.allclose(got, torch.as_tensor(np.stack(want)), atol=1e-9)
+    # the documented example, and the refusals
+    assert pre_crash_rows([3, 3, 2], torch.tensor([3, 1, 3]), torch.tensor([True, False, False]), 2).tolist() == [3, 6]
+    with pytest.raises(ValueError, match="call 1 holds 1 rows but 2 robots were running"):
+        pre_crash_rows([3, 1], torch.tensor([3, 1, 3]), torch.tensor([True, False, False]), 2)
+    with pytest.raises(ValueError, match="window=0 must be >= 1"):
+        pre_crash_rows([3], torch.tensor([1, 1, 1]), torch.tensor([True, False, False]), 0)
 
 
 def test_state_ranking_counts_pairs_by_hand():
@@ -128,3 +166,33 @@ def test_shield_validation_compares_the_risk_critic_with_iql(tmp_path):
     assert json.loads((tmp_path / "out" / "ranking.json").read_text())["risk_minus_iql"]["top1_safe"]["states"] \
         == diff["top1_safe"]["states"]
     assert "risk critic - IQL" in (tmp_path / "out" / "ranking.md").read_text()
+
+
+def test_shield_validation_ranks_the_states_before_the_actors_collisions(tmp_path):
+    """rank_from=pre_crash: an actor that always drives straight at full speed crashes in SEnv3, and the
+    ranking check takes its states from the last steps before those crashes (the actor's own action
+    there crashes in some of them by construction)."""
+    from conftest import load_script
+
+    from fanav_trl.learn.models import save_actor
+    from fanav_trl.learn.risk import RiskCritic, make_risk_network, save_risk_critic
+
+    sv = load_script("recipes/shield_validation.py", "shield_validation")
+    torch.manual_seed(0)
+    actor = make_actor(40, LOW, HIGH, hidden=(16,))
+    with torch.no_grad():  # a constant output: v's loc far up the tanh (0.5 m/s), w's loc 0
+        last = dict(actor.named_parameters())
+        last["module.0.module.0.2.weight"].zero_()
+        last["module.0.module.0.2.bias"].copy_(torch.tensor([6.0, 0.0, 0.0, 0.0]))
+    save_actor(actor, tmp_path / "actor.pt")
+    save_risk_critic(RiskCritic([make_risk_network(40, 2, (16,))], obs_dim=40), tmp_path / "risk.pt")
+    argv = [f"actor={tmp_path / 'actor.pt'}", f"risk={tmp_path / 'risk.pt'}", "rooms=SEnv3", "tasks=6",
+            "max_steps=80", "eps=[]", "iql_eps=[]", "rank_states=50", "rank_horizon=2", "rank_from=pre_crash",
+            "rank_window=2", f"out={tmp_path / 'out'}"]
+    res = sv.main(argv)
+    r = res["ranking"]["SEnv3"]["risk"]
+    assert 2 <= r["states"] <= 12  # 2 states before each of the >= 1 crashes (at most 6 tasks)
+    assert r["actor_safe"] < 1.0 or r["mixed_states"] == 0
+    assert "before the actor's collisions" in (tmp_path / "out" / "ranking.md").read_text()
+    with pytest.raises(SystemExit, match="rank_from=near or rank_from=pre_crash"):
+        sv.main([*argv[:-1], "rank_from=crash", f"out={tmp_path / 'bad'}"])

@@ -28,7 +28,8 @@ runs them on a folder of runs and writes the report), one module per link:
   room for a fixed goal (heading at the goal, v = w = 0), cells where the robot's disc overlaps an
   obstacle masked, drawn side by side;
 * :mod:`~fanav_trl.diagnostics.ranking` -- :func:`branch_crashes`: ground-truth collisions of candidate
-  actions by branched rollouts from recorded states; :func:`state_ranking` / :func:`ranking_metrics` /
+  actions by branched rollouts from recorded states (:func:`pre_crash_rows`: the states just before a
+  rollout's collisions); :func:`state_ranking` / :func:`ranking_metrics` /
   :func:`paired_ranking_difference`: does a score (risk critic, IQL's ``V - min Q``) rank them by outcome?
 
 :mod:`~fanav_trl.diagnostics.tensors` holds what they share (float32 conversion, chunked network calls).
@@ -50,7 +51,13 @@ from fanav_trl.diagnostics.advantage import (
 from fanav_trl.diagnostics.checkpoint import RunModels, checkpoint_steps, deterministic, load_run
 from fanav_trl.diagnostics.contrast import ActionContrast, action_contrast, near_obstacle, offsets
 from fanav_trl.diagnostics.distance import policy_distance, policy_distances
-from fanav_trl.diagnostics.ranking import branch_crashes, paired_ranking_difference, ranking_metrics, state_ranking
+from fanav_trl.diagnostics.ranking import (
+    branch_crashes,
+    paired_ranking_difference,
+    pre_crash_rows,
+    ranking_metrics,
+    state_ranking,
+)
 from fanav_trl.diagnostics.states import make_sim, observations_at, rollout_states, sample_states
 from fanav_trl.diagnostics.tensors import CHUNK, Tensorish
 from fanav_trl.diagnostics.valuemap import ValueMap, save_value_maps, value_map
@@ -80,6 +87,7 @@ __all__ = [
     "save_value_maps",
     "branch_crashes",
     "state_ranking",
+    "pre_crash_rows",
     "ranking_metrics",
     "paired_ranking_difference",
     "MAX_WEIGHT",

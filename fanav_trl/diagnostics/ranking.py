@@ -34,7 +34,39 @@ import torch
 
 from fanav_trl.diagnostics.checkpoint import deterministic
 
-__all__ = ["branch_crashes", "state_ranking", "ranking_metrics", "paired_ranking_difference"]
+__all__ = ["branch_crashes", "pre_crash_rows", "state_ranking", "ranking_metrics", "paired_ranking_difference"]
+
+
+def pre_crash_rows(call_sizes: Sequence[int], steps: torch.Tensor, collision: torch.Tensor,
+                   window: int) -> torch.Tensor:
+    """Row indices, into the concatenated states a policy saw over an Evaluator rollout, of the last
+    ``window`` steps before each collision (the colliding step's own state included).
+
+    ``call_sizes``: the batch size of each policy call, in order (call ``t`` is step ``t``); ``steps`` /
+    ``collision``: every robot's episode length and outcome (``[n]``, the rollout's robot order, e.g.
+    ``episodes["steps"].reshape(-1)``). A call of all ``n`` robots maps row ``i`` to robot ``i``; a
+    smaller one (the Evaluator's ``skip_finished``) holds the robots still running at step ``t`` --
+    those with ``steps > t`` -- in robot order. A call size that matches neither is refused.
+
+        >>> pre_crash_rows([3, 3, 2], torch.tensor([3, 1, 3]), torch.tensor([True, False, False]), window=2)
+        tensor([3, 6])
+    """
+    steps, collision = torch.as_tensor(steps).reshape(-1), torch.as_tensor(collision).reshape(-1).bool()
+    n = steps.numel()
+    if window < 1:
+        raise ValueError(f"window={window} must be >= 1 (steps before a collision)")
+    if collision.numel() != n:
+        raise ValueError(f"steps ({n}) and collision ({collision.numel()}) need one entry per robot")
+    rows, offset = [], 0
+    for t, m in enumerate(int(m) for m in call_sizes):
+        robots = torch.arange(n) if m == n else torch.nonzero(steps > t).reshape(-1)
+        if robots.numel() != m:
+            raise ValueError(f"call {t} holds {m} rows but {robots.numel()} robots were running at step {t}; "
+                             "pass the policy calls of one rollout and its episodes' steps")  # fmt: skip
+        keep = collision[robots] & (t >= steps[robots] - window) & (t < steps[robots])
+        rows.append(offset + torch.nonzero(keep).reshape(-1))
+        offset += m
+    return torch.cat(rows) if rows else torch.zeros(0, dtype=torch.long)
 
 
 @torch.no_grad()
