@@ -55,5 +55,8 @@ cells:
     reuse: {bc: demo_noise_natural}
   demo_noise_injected:
     description: DAgger demonstrator sampling its TanhNormal plus near-miss injection
+    # collected by: python recipes/collect.py out=data/SEnv1_200k_own_injected inject=near_miss workers=1
+    #               calibration=results/datasets/calibration_demonstrator.json
+    # (the own cells' data/SEnv1_200k_own: results/datasets/SEnv1_200k_own/command.txt)
     dataset: data/SEnv1_200k_own_injected
     methods: [bc, iql_so, iql_ca]
