@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from fanav_trl.evaluate import EvalResult, format_table, read_table, write_table
-from fanav_trl.learn.methods import method_spec
+from fanav_trl.learn.methods import METHODS, method_spec
 from fanav_trl.stats import (
     METRICS,
     overall,
@@ -75,8 +75,9 @@ Evals = Mapping[str, Sequence[EvalResult]]  # method -> one result per seed
 
 
 def display_name(method: str) -> str:
-    """The name of ``method`` in tables and figures (``"iql_ca"`` -> ``"IQL-CA"``)."""
-    return method_spec(method).display
+    """The name of ``method`` in tables and figures (``"iql_ca"`` -> ``"IQL-CA"``); a label that is no
+    method's name (e.g. ``"BC + shield"``, a row of ``recipes/tradeoff.py``) stands for itself."""
+    return method_spec(method).display if method in METHODS else method
 
 
 def outcome_stack(results: Sequence[EvalResult], room: str, key: str) -> np.ndarray:

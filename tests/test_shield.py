@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -339,3 +340,47 @@ def test_shield_trials_pairs_a_shielded_method_with_bc_alone_too(tmp_path):
     (res / "actors" / "selection.json").write_text(json.dumps(selection))
     with pytest.raises(SystemExit, match=r"against=bc: its published seeds \[0, 7\] are not those of"):
         st.main(argv)
+
+
+def test_tradeoff_recipe_pairs_shielded_rows_with_the_methods(tmp_path):
+    """recipes/tradeoff.py: a shielded row whose episodes are BC's own pairs with BC to exactly 0 [0, 0],
+    the rates are the episodes' means, the intervention rates the mean over seeds; bad labels refused."""
+    from conftest import load_script
+
+    tr = load_script("recipes/tradeoff.py", "tradeoff")
+    g = np.random.default_rng(0)
+
+    def room_cols():
+        succ = g.random((3, 4)) < 0.8
+        coll = ~succ & (g.random((3, 4)) < 0.7)
+        return {"success": succ.tolist(), "collision": coll.tolist(), "timeout": (~succ & ~coll).tolist(),
+                "steps": np.full((3, 4), 10).tolist(), "path_length": np.ones((3, 4)).tolist(),
+                "min_clearance": np.ones((3, 4)).tolist()}
+
+    episodes = {m: {str(s): {"SEnv1": room_cols(), "SEnv3": room_cols()} for s in (0, 1)} for m in ("BC", "IQL-CA")}
+    (tmp_path / "res").mkdir()
+    (tmp_path / "res" / "episodes.json").write_text(json.dumps(episodes))
+    shield = tmp_path / "bc_trials"
+    shield.mkdir()
+    for s, rate in ((0, 1.0), (1, 3.0)):  # BC's own episodes, as if the shield never changed an outcome
+        result = {"episodes": episodes["BC"][str(s)], "rates": {}}
+        (shield / f"bc_seed{s}.json").write_text(json.dumps({
+            "result": result, "eps": 0.5,
+            "per_room": {r: {"steps": 100, "interventions": int(rate), "rate": rate} for r in ("SEnv1", "SEnv3")}}))
+    out = tmp_path / "out"
+    res = tr.main([f"results={tmp_path / 'res'}", f"shielded=BC + shield={shield}", f"out={out}", "n_boot=200"])
+    assert list(res["ci"]) == ["BC", "IQL-CA", "BC + shield"]
+    sr = np.mean([episodes["BC"][s]["SEnv1"]["success"] for s in ("0", "1")]) * 100
+    assert res["ci"]["BC + shield"]["SEnv1"]["SR"][0] == pytest.approx(sr)
+    same = [r for r in res["paired"] if r["method"] == "BC + shield" and r["baseline"] == "BC"]
+    assert len(same) == 6 and all((r["diff"], r["lo"], r["hi"]) == (0.0, 0.0, 0.0) for r in same)  # 2 metrics x 3
+    assert {r["baseline"] for r in res["paired"]} == {"BC", "IQL-CA"}
+    assert res["interventions"] == {"BC + shield": {"SEnv1": 2.0, "SEnv3": 2.0}}
+    for f in ("table_ci.md", "paired.md", "tradeoff.png", "interventions.md", "config.json"):
+        assert (out / f).is_file(), f
+    with pytest.raises(SystemExit, match="are method names"):
+        tr.main([f"results={tmp_path / 'res'}", f"shielded=BC={shield}", f"out={out}"])
+    with pytest.raises(SystemExit, match="must be <label>=<a shield_trials folder"):
+        tr.main([f"results={tmp_path / 'res'}", f"shielded=BC + shield={tmp_path / 'nowhere'}", f"out={out}"])
+    with pytest.raises(SystemExit, match="does not exist; run recipes/compare.py"):
+        tr.main([f"results={tmp_path / 'none'}", f"out={out}"])
