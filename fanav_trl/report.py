@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from fanav_trl.evaluate import EvalResult, format_table, read_table, write_table
-from fanav_trl.learn.methods import METHODS, method_spec
+from fanav_trl.learn.methods import method_spec
 from fanav_trl.stats import (
     METRICS,
     overall,
@@ -63,7 +63,7 @@ from fanav_trl.stats import (
     room_rates,
 )
 
-__all__ = ["OUTCOME_KEYS", "display_name", "outcome_stack", "rates_table", "side_by_side", "per_model_table",
+__all__ = ["OUTCOME_KEYS", "Label", "display_name", "outcome_stack", "rates_table", "side_by_side", "per_model_table",
            "per_model_note", "ci_table", "write_ci",
            "paired_rows", "resolution_note", "write_paired", "write_tables", "sweep_row", "write_sweep", "bc_check",
            "bc_line", "episodes_json", "rooms_line"]
@@ -74,10 +74,14 @@ PAPER_NOTE = "paper: Table III of the paper (results/paper/table3.csv), 1 policy
 Evals = Mapping[str, Sequence[EvalResult]]  # method -> one result per seed
 
 
+class Label(str):
+    """A row of the tables that is no method (e.g. ``Label("BC + shield")``, ``recipes/tradeoff.py``): an
+    ``Evals`` key that :func:`display_name` shows as it is (a plain unknown name is refused)."""
+
+
 def display_name(method: str) -> str:
-    """The name of ``method`` in tables and figures (``"iql_ca"`` -> ``"IQL-CA"``); a label that is no
-    method's name (e.g. ``"BC + shield"``, a row of ``recipes/tradeoff.py``) stands for itself."""
-    return method_spec(method).display if method in METHODS else method
+    """The name of ``method`` in tables and figures (``"iql_ca"`` -> ``"IQL-CA"``; a :class:`Label` as it is)."""
+    return str(method) if isinstance(method, Label) else method_spec(method).display
 
 
 def outcome_stack(results: Sequence[EvalResult], room: str, key: str) -> np.ndarray:

@@ -39,7 +39,7 @@ sys.path.insert(0, str(ROOT))
 from fanav_trl.config import parse_config  # noqa: E402
 from fanav_trl.evaluate import EvalResult  # noqa: E402
 from fanav_trl.learn.methods import METHODS  # noqa: E402
-from fanav_trl.report import ci_table, paired_rows, write_ci, write_paired  # noqa: E402
+from fanav_trl.report import Label, ci_table, paired_rows, write_ci, write_paired  # noqa: E402
 
 
 @dataclass
@@ -82,7 +82,7 @@ def load_shielded(spec: str) -> tuple[dict[str, list[EvalResult]], dict[str, dic
             raise SystemExit(f"tradeoff.py: shielded entry {item!r} must be <label>=<a shield_trials folder with "
                              "<method>_seed<s>.json files>")
         runs = [json.loads(f.read_text()) for f in files]
-        evals[label.strip()] = [EvalResult.from_json(r["result"]) for r in runs]
+        evals[Label(label.strip())] = [EvalResult.from_json(r["result"]) for r in runs]
         rooms = runs[0]["per_room"]
         rates[label.strip()] = {room: float(np.mean([r["per_room"][room]["rate"] for r in runs])) for room in rooms}
     return evals, rates
