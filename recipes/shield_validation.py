@@ -170,6 +170,7 @@ def main(argv: list[str] | None = None) -> dict:
     # ---- 1. rates on validation tasks
     rows: dict[str, dict] = {}
     states: dict[str, dict] = {}
+    pre_crash: dict[str, torch.Tensor] = {}  # room -> row indices into states[room] (rank_from=pre_crash)
     for lab, _, _ in runs:
         done_file = out / f"{lab}_shield.json"
         need_states = lab == "actor" and cfg.rank_states > 0
@@ -184,10 +185,11 @@ def main(argv: list[str] | None = None) -> dict:
             results[room] = res
             if need_states:
                 states[room] = {k: torch.cat([s[k] for s in counted.states], 0) for k in counted.states[0]}
-                ep = res.episodes[room]
-                states[room]["_pre_crash"] = pre_crash_rows([s["obs"].shape[0] for s in counted.states],
-                                                            ep["steps"].reshape(-1), ep["collision"].reshape(-1),
-                                                            cfg.rank_window)  # fmt: skip
+                if cfg.rank_from == "pre_crash":
+                    ep = res.episodes[room]
+                    pre_crash[room] = pre_crash_rows([s["obs"].shape[0] for s in counted.states],
+                                                     ep["steps"].reshape(-1), ep["collision"].reshape(-1),
+                                                     cfg.rank_window)  # fmt: skip
         per_room["Overall"] = {m: float(np.mean([per_room[r][m] for r in rooms])) for m in ("SR", "CR", "TR", "IR")}
         rows[lab] = per_room
         merged = {"rates": {r: results[r].rates[r] for r in rooms},
@@ -216,9 +218,11 @@ def main(argv: list[str] | None = None) -> dict:
     pooled: dict[str, tuple] = {}  # room -> (scorer -> score [S, C], crash [S, C])
     g = torch.Generator().manual_seed(cfg.seed)
     for room in rooms if cfg.rank_states > 0 else []:
-        st = dict(states[room])
-        pre = st.pop("_pre_crash")
-        pool = pre if cfg.rank_from == "pre_crash" else torch.nonzero(near_obstacle(st["obs"], cfg.near)).reshape(-1)
+        st = states[room]
+        if cfg.rank_from == "pre_crash":
+            pool = pre_crash[room]
+        else:
+            pool = torch.nonzero(near_obstacle(st["obs"], cfg.near)).reshape(-1)
         pick = pool[torch.randperm(pool.numel(), generator=g)[: cfg.rank_states]]
         if pick.numel() == 0:
             ranking[room] = {"states": 0}

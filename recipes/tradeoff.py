@@ -30,8 +30,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
-from tensordict import TensorDict
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -50,14 +48,6 @@ class Config:
     n_boot: int = 4000
 
 
-def _result(rooms: dict) -> EvalResult:
-    eps = {}
-    for room, cols in rooms.items():
-        tens = {k: torch.as_tensor(np.asarray(v)) for k, v in cols.items()}
-        eps[room] = TensorDict(tens, batch_size=next(iter(tens.values())).shape[:2])
-    return EvalResult(episodes=eps, rates={})
-
-
 def load_methods(results: Path) -> dict[str, list[EvalResult]]:
     """method key -> per-seed EvalResults (seed order) from ``<results>/episodes.json``."""
     path = results / "episodes.json"
@@ -68,7 +58,8 @@ def load_methods(results: Path) -> dict[str, list[EvalResult]]:
     unknown = sorted(set(data) - set(keys))
     if unknown:
         raise SystemExit(f"tradeoff.py: {path} names methods {unknown} that no METHODS entry displays as")
-    return {keys[m]: [_result(per[s]) for s in sorted(per, key=int)] for m, per in data.items()}
+    return {keys[m]: [EvalResult.from_json({"episodes": per[s], "rates": {}}) for s in sorted(per, key=int)]
+            for m, per in data.items()}
 
 
 def load_shielded(spec: str) -> tuple[dict[str, list[EvalResult]], dict[str, dict]]:
