@@ -44,7 +44,11 @@ KW = dict(scenarios=["SEnv1", "SEnv2"], trials=1, tasks=2, max_steps=15)
 
 @pytest.fixture(scope="module")
 def local_ray():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20)
+    # on 2 busy cores a raylet can miss the GCS's health checks (default: 5 misses of 10 s), and the node's death
+    # ends this process (Ray's driver) with status 1; the memory monitor is off, so only these tests kill workers
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20,
+             _system_config={"health_check_failure_threshold": 60, "health_check_timeout_ms": 30000,
+                             "memory_monitor_refresh_ms": 0})
     yield
     ray.shutdown()
 
