@@ -75,6 +75,10 @@ def load(argv: list[str]) -> tuple[dict, list[str], bool]:
         missing = [m for m in reuse if m not in cfg["cells"].get(reuse[m], {}).get("methods", [])]
         if missing:
             raise SystemExit(f"factorial.py: cell {name}: reuse {missing} names a cell that does not train that method")
+        other = {m: c for m, c in reuse.items() if cfg["cells"][c]["dataset"] != cell["dataset"]}
+        if other:
+            raise SystemExit(f"factorial.py: cell {name}: reuse {other} names a cell trained on another dataset; "
+                             f"reuse only a cell with dataset: {cell['dataset']}")
     return cfg, names, opts.summary_only
 
 

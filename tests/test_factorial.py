@@ -41,6 +41,11 @@ def test_refuses_unknown_cells_train_keys_and_reuse(tmp_path):
            "b": {"dataset": "d", "methods": ["iql_ca"], "reuse": {"bc": "a"}}}
     with pytest.raises(SystemExit, match="does not train"):
         fac.load([f"config={_table(tmp_path, bad)}"])
+    elsewhere = {"a": {"dataset": "d", "methods": ["bc"]},
+                 "b": {"dataset": "e", "methods": ["iql_ca"], "reuse": {"bc": "a"}}}
+    with pytest.raises(SystemExit, match=r"^factorial.py: cell b: reuse \{'bc': 'a'\} names a cell trained on another "
+                                         "dataset; reuse only a cell with dataset: e$"):
+        fac.load([f"config={_table(tmp_path, elsewhere)}"])
     with pytest.raises(SystemExit, match="^unknown setting 'cell'; known keys: config, cells, summary_only$"):
         fac.load(["cell=a"])
     with pytest.raises(SystemExit, match="^setting summary_only='maybe': expected true or false$"):

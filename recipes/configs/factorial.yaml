@@ -41,18 +41,33 @@ cells:
     methods: [iql_so, iql_ca]
     train: {temperature: 10.0, reward_scale: 10.0}
     reuse: {bc: demo_noise_natural}
+  # A second sample of the demonstrator's noisy data: data/SEnv1_200k_own (2026-12-15) was collected under an
+  # AVX-512 CPU's own kernels, which an AVX2 machine cannot reproduce, so the temperature-3 cells run on a
+  # new collection under the kernel pin (same command, rows reproducible on any x86-64 CPU) with their own
+  # temperature-1 baseline, and temperature 10 again as a replication of demo_noise_natural_t10 on new rows.
+  #   python recipes/collect.py out=data/SEnv1_200k_own_pinned workers=1 calibration=results/datasets/calibration_demonstrator.json
+  demo_noise_natural_pinned:
+    description: as demo_noise_natural, on the second sample data/SEnv1_200k_own_pinned
+    dataset: data/SEnv1_200k_own_pinned
+    methods: [bc, iql_so, iql_ca]
   demo_noise_natural_t3:
-    description: as demo_noise_natural, temperature 3
-    dataset: data/SEnv1_200k_own
+    description: as demo_noise_natural_pinned, temperature 3
+    dataset: data/SEnv1_200k_own_pinned
     methods: [iql_so, iql_ca]
     train: {temperature: 3.0}
-    reuse: {bc: demo_noise_natural}
+    reuse: {bc: demo_noise_natural_pinned}
   demo_noise_natural_t3_r10:
-    description: as demo_noise_natural, temperature 3 and rewards x10
-    dataset: data/SEnv1_200k_own
+    description: as demo_noise_natural_pinned, temperature 3 and rewards x10
+    dataset: data/SEnv1_200k_own_pinned
     methods: [iql_so, iql_ca]
     train: {temperature: 3.0, reward_scale: 10.0}
-    reuse: {bc: demo_noise_natural}
+    reuse: {bc: demo_noise_natural_pinned}
+  demo_noise_natural_t10_pinned:
+    description: as demo_noise_natural_pinned, temperature 10 (demo_noise_natural_t10 again on the second sample)
+    dataset: data/SEnv1_200k_own_pinned
+    methods: [iql_so, iql_ca]
+    train: {temperature: 10.0}
+    reuse: {bc: demo_noise_natural_pinned}
   demo_noise_injected:
     description: DAgger demonstrator sampling its TanhNormal plus near-miss injection
     # collected by: python recipes/collect.py out=data/SEnv1_200k_own_injected inject=near_miss workers=1
