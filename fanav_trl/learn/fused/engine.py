@@ -664,8 +664,10 @@ class StackedDWBC(StackedIQL):
         return e / e.sum(-1, keepdim=True).clamp_min(tiny), o / o.sum(-1, keepdim=True).clamp_min(tiny)
 
     def _discriminator_phase(self, actor, disc, sa, obs, u, logdet, is_exp):
-        """Cross-entropy of the discriminator: (loss [K], discriminator gradients)."""
-        log_prob, _ = self._log_prob(actor, obs, u, logdet, keep=False)
+        """Cross-entropy of the discriminator: (loss [K], discriminator gradients, and the actor's
+        ``log pi`` with what its backward needs, which the actor step reuses: its parameters have not
+        moved in between)."""
+        log_prob, ctx = self._log_prob(actor, obs, u, logdet)
         sig, d, saved = self._discriminate(disc, sa, log_prob, keep=True)
         me, mo = self._set_means(is_exp, d.dtype)
         if self.pu_learning:
@@ -676,11 +678,11 @@ class StackedDWBC(StackedIQL):
         loss = (me * pos).sum(-1) + (mo * neg).sum(-1)
         inside = (sig >= D_CLIP[0]) & (sig <= D_CLIP[1])
         g = torch.where(inside, (me * d_pos + mo * d_neg) * sig * (1.0 - sig), 0.0)
-        return loss, mlp_backward(saved, g.unsqueeze(-1))
+        return loss, mlp_backward(saved, g.unsqueeze(-1)), log_prob, ctx
 
-    def _dwbc_actor_phase(self, actor, disc, sa, obs, u, logdet, is_exp):
-        """``mean_exp(-w log pi) + mean_col(-w log pi)``: (loss [K], mean -log pi [K], actor gradients)."""
-        log_prob, ctx = self._log_prob(actor, obs, u, logdet)
+    def _dwbc_actor_phase(self, disc, sa, log_prob, ctx, is_exp):
+        """``mean_exp(-w log pi) + mean_col(-w log pi)``: (loss [K], mean -log pi [K], actor gradients),
+        with the stepped discriminator and the discriminator phase's ``log pi``."""
         _, d, _ = self._discriminate(disc, sa, log_prob)
         me, mo = self._set_means(is_exp, d.dtype)
         c = dwbc_weights(d, is_exp, alpha=self.alpha, eta=self.eta) * (me + mo)
@@ -697,9 +699,9 @@ class StackedDWBC(StackedIQL):
                              "actor batch")  # fmt: skip
         self.step_count += 1
         args = (mix.sa, mix.obs, mix.u, mix.logdet, mix.is_exp)
-        ld, gd = self._run_phase("discriminator", self.actor, self.disc, *args)
+        ld, gd, log_prob, ctx = self._run_phase("discriminator", self.actor, self.disc, *args)
         self._adam_step("discriminator", gd)
-        la, ent, ga = self._run_phase("dwbc_actor", self.actor, self.disc, *args)
+        la, ent, ga = self._run_phase("dwbc_actor", self.disc, mix.sa, log_prob, ctx, mix.is_exp)
         self._adam_step("actor", ga)
         if self.device.type == "cpu" and int(self.step_count) % DENORMAL_FLUSH_EVERY == 0:
             self.flush_denormal_moments()
@@ -710,7 +712,7 @@ class StackedDWBC(StackedIQL):
     def flops_per_step(self, batch_size: int) -> int:
         aw = [self.actor[0].shape[1]] + [w.shape[2] for w in self.actor[::2]]
         dw = [self.disc[0].shape[1]] + [w.shape[2] for w in self.disc[::2]]
-        actor = self.K * (mlp_flops(aw, batch_size) + mlp_flops(aw, batch_size, backward=True))
+        actor = self.K * mlp_flops(aw, batch_size, backward=True)  # one forward, shared by both steps
         return actor + self.K * (mlp_flops(dw, batch_size, backward=True) + mlp_flops(dw, batch_size))
 
 
