@@ -45,28 +45,31 @@ cells:
   # AVX-512 CPU's own kernels, which an AVX2 machine cannot reproduce, so the temperature-3 cells run on a
   # new collection under the kernel pin (same command, rows reproducible on any x86-64 CPU) with their own
   # temperature-1 baseline, and temperature 10 again as a replication of demo_noise_natural_t10 on new rows.
+  # They train in float32: the `session` preset's bf16 needs a CPU with native bfloat16, the AVX2 machine that
+  # collected this sample has none.
   #   python recipes/collect.py out=data/SEnv1_200k_own_pinned workers=1 calibration=results/datasets/calibration_demonstrator.json
   demo_noise_natural_pinned:
     description: as demo_noise_natural, on the second sample data/SEnv1_200k_own_pinned
     dataset: data/SEnv1_200k_own_pinned
     methods: [bc, iql_so, iql_ca]
+    train: {precision: fp32}
   demo_noise_natural_t3:
     description: as demo_noise_natural_pinned, temperature 3
     dataset: data/SEnv1_200k_own_pinned
     methods: [iql_so, iql_ca]
-    train: {temperature: 3.0}
+    train: {temperature: 3.0, precision: fp32}
     reuse: {bc: demo_noise_natural_pinned}
   demo_noise_natural_t3_r10:
     description: as demo_noise_natural_pinned, temperature 3 and rewards x10
     dataset: data/SEnv1_200k_own_pinned
     methods: [iql_so, iql_ca]
-    train: {temperature: 3.0, reward_scale: 10.0}
+    train: {temperature: 3.0, reward_scale: 10.0, precision: fp32}
     reuse: {bc: demo_noise_natural_pinned}
   demo_noise_natural_t10_pinned:
     description: as demo_noise_natural_pinned, temperature 10 (demo_noise_natural_t10 again on the second sample)
     dataset: data/SEnv1_200k_own_pinned
     methods: [iql_so, iql_ca]
-    train: {temperature: 10.0}
+    train: {temperature: 10.0, precision: fp32}
     reuse: {bc: demo_noise_natural_pinned}
   demo_noise_injected:
     description: DAgger demonstrator sampling its TanhNormal plus near-miss injection
@@ -75,3 +78,4 @@ cells:
     # (the own cells' data/SEnv1_200k_own: results/datasets/SEnv1_200k_own/command.txt)
     dataset: data/SEnv1_200k_own_injected
     methods: [bc, iql_so, iql_ca]
+    train: {precision: fp32}  # collected and trained on the AVX2 machine, as the pinned cells
