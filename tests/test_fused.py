@@ -143,10 +143,13 @@ def test_vectorised_stack_equals_separate_runs(data):
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_compiled_step_equals_eager_step(data, precision):
+def test_compiled_step_equals_eager_step(data, precision, monkeypatch):
     """torch.compile of the hand-written phases (bias add fused with ReLU) == the eager phases."""
     if precision == "bf16" and not fused.bf16_supported("cpu")[0]:
-        pytest.skip("no native bf16 on this CPU (the bf16 refusal is tested below)")
+        # training refuses bf16 without native support (tested below); torch still computes it, more
+        # slowly, with the same roundings, so the compiled-vs-eager check runs on every CPU
+        monkeypatch.setattr("fanav_trl.learn.fused.engine.check_precision",
+                            lambda p, d: torch.bfloat16 if p == "bf16" else None)
     small = dict(SMALL, hidden=(64, 64))  # 64-wide hidden layers run in bf16 (layer_dtypes)
     cfgs = [TrainConfig(method=m, seed=s, **small) for s, m in enumerate(("iql_ca", "iql_dm"))]
     eager, compiled = (
