@@ -95,7 +95,7 @@ class TrainConfig:
     device: str = "cpu"  # cpu | cuda[:N]: networks, optimizers, sampled batches (docs/gpu.md)
     fused: bool = False  # the fused update of fanav_trl.learn.fused (same semantics, own sampling stream)
     precision: str = "fp32"  # fp32 | bf16 (bfloat16 matmuls, float32 weights and losses; fused only)
-    compile: bool = False  # torch.compile the fused loss phases (eager fallback); 15-30 s to build, long runs only
+    compile: bool = False  # torch.compile the fused loss phases (eager fallback); slow to build, long runs only
     num_threads: int | None = None  # torch.set_num_threads; None leaves torch's default
     logger: str = "csv"  # csv | tensorboard | none
     progress: bool = True

@@ -25,8 +25,8 @@ Design choices
   same beams is 0.1 mm.  Ray-casting cost is unchanged.
 * **Cylinders are capsules** whose straight part spans z in [0, obstacle_height]: in the LiDAR plane
   and over the robot disc's height they are exactly the cylinder, and Bullet's ray test converges
-  on a capsule (a swept segment) far faster than on a cylinder: 15 vs 35-40 ms per 1080 rays in
-  SEnv1 on the shared 2-core dev box, identical accuracy (0.17 mm worst over 15 random scans).
+  on a capsule (a swept segment) far faster than on a cylinder, with the same accuracy (measured:
+  docs/performance.md, "Measurements the code's design rests on").
 * **Collision** = the disc touches an obstacle: ``getClosestPoints(..., distance=0.0)`` is
   non-empty (``getContactPoints`` reports nothing between static bodies, it only reads the
   contact cache of a simulation step, which a kinematic world never runs).  Measured exactness:

@@ -58,8 +58,8 @@ refuses it on a CPU without AVX512-BF16 / AMX-BF16.
 ``compile=True`` wraps the loss phases (IQL: three) in ``torch.compile`` (eager fallback with a warning if
 compilation fails): inductor fuses each layer's bias add, ReLU and cast to the next layer's dtype, and
 the gradient-side masks, casts and bias sums, into a few C++ loops around the batched matmuls.
-Compile is off by default in ``TrainConfig``: building the graphs takes 15-30 s on this 2-core
-machine and gives 1.2-1.8x (most for bf16 stacks; see ``bench/train_throughput.py``), so
+Compile is off by default in ``TrainConfig``: building the graphs takes tens of seconds and pays
+only over long runs (most for bf16 stacks; ``bench/train_throughput.py``, docs/performance.md), so
 ``recipes/train.py`` turns it on for runs of >= 20k steps and the ``session`` / ``full`` comparison
 presets set it.
 

@@ -432,9 +432,9 @@ class StackedIQL:
         ``DENORMAL_FLUSH_EVERY`` steps on a CPU).
 
         Parameters whose gradient stays zero (weights behind dead ReLU units) have moments that decay
-        by beta1 / beta2 per step into the denormal range, where x86 CPUs compute ~100x slower: a
-        20k-step stack of 15 IQL runs held ~3% of its moments there, and with that share one fused
-        Adam step takes ~10x as long (``bench/denormal_adam.py``). A moment that small moves its
+        by beta1 / beta2 per step into the denormal range, where x86 CPUs compute far slower, and a
+        long run's stack holds enough of them to slow every fused Adam step several-fold
+        (``bench/denormal_adam.py``, docs/performance.md). A moment that small moves its
         parameter by < 1e-30 lr, so zeroing it (what the CPU's flush-to-zero mode does) changes
         nothing else; ``torch.set_flush_denormal(True)`` reaches only threads started after it, which
         is why the recipes call it first thing and this runs as well.

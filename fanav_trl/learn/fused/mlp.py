@@ -30,9 +30,9 @@ LOWP_MIN_NETS = 8  # on a CPU, thin layers run in bf16 only for stacks of at lea
 def layer_dtypes(params: Sequence[Tensor], lowp: torch.dtype | None, device: torch.device) -> list:
     """The matmul dtype of each layer of a stacked MLP (``None`` = float32).
 
-    With ``lowp`` (bf16), every layer runs in it on a GPU. On a CPU a bf16 ``bmm`` costs ~45-55 us per call
-    whatever its size (oneDNN), against ~8-26 us for a float32 ``bmm`` of a thin layer (36-42 inputs,
-    or 1-4 outputs) of one or two nets, so thin layers of small stacks stay float32 and only the
+    With ``lowp`` (bf16), every layer runs in it on a GPU. On a CPU a bf16 ``bmm`` (oneDNN) costs a fixed
+    overhead per call whatever its size, several times a float32 ``bmm`` of a thin layer (36-42 inputs,
+    or 1-4 outputs) of one or two nets (docs/performance.md), so thin layers of small stacks stay float32 and only the
     hidden x hidden layers (and every layer of a stack of >= 8 nets) run in bf16.
     """
     ws = params[::2]

@@ -70,11 +70,10 @@ def retain_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 1 
 
     Every fused step allocates and frees the same few-MB activation and gradient tensors. glibc serves
     blocks above its mmap threshold with fresh ``mmap`` pages and trims the heap top after large
-    frees, so each step page-faults (and the kernel zeroes) those megabytes again: in the 20-run
-    protocol stacks that was ~4k minor faults (16 MB) per step, and keeping the blocks made the step
-    ~15% faster (``bench/train_profile.py retain=0`` vs ``retain=1``). Raising both thresholds (``mallopt``) keeps
-    the blocks in the heap. A process-wide setting, like ``torch.set_flush_denormal``: the recipes call
-    it first thing. Returns False (and changes nothing) where the C library is not glibc.
+    frees, so each step page-faults (and the kernel zeroes) those megabytes again (measured by
+    ``bench/train_profile.py retain=0`` vs ``retain=1``; docs/performance.md). Raising both thresholds
+    (``mallopt``) keeps the blocks in the heap. A process-wide setting, like ``torch.set_flush_denormal``:
+    the recipes call it first thing. Returns False (and changes nothing) where the C library is not glibc.
     """
     import ctypes
     import platform
