@@ -10,7 +10,7 @@ from conftest import KillAt, kill_and_resume
 from tensordict import TensorDict
 from torchrl.modules import MLP, ValueOperator
 
-from fanav_trl.learn.dwbc import LOG_PI, DWBCLoss, dwbc_weights
+from fanav_trl.learn.dwbc import LOG_PI, DWBCLoss, dwbc_weights, scaled_log_pi
 from fanav_trl.learn.losses import BCLoss
 from fanav_trl.learn.models import make_actor
 from fanav_trl.learn.training import Run, TrainConfig, synthetic_rows, train, train_seeds
@@ -74,15 +74,16 @@ def test_actor_loss_on_a_constructed_discriminator():
         td["is_exp"] = rows
         return bc(td)["loss_actor"].item()
 
-    # expert rows at d = 0.5 (weight 7), D_col rows clipped to d = 0.1 (weight 0): 7 x BC on D_exp only
+    # expert rows at d = 0.5 (weight alpha - 1 - 4 eta = 4.5 at the defaults 7.5, 0.5), D_col rows clipped to
+    # d = 0.1 (weight 0): 4.5 x BC on D_exp only
     td = _batch(0.0, -5.0)
     assert loss.discriminator(td).tolist() == pytest.approx([0.5] * 8 + [0.1] * 8)
     la, _ = loss.actor_loss(td.clone())
-    assert la.item() == pytest.approx(7.0 * nll(td, td["is_exp"]), rel=1e-5)
-    # D_col rows clipped to d = 0.9 (weight 9) join in: 7 x BC(D_exp) + 9 x BC(D_col)
+    assert la.item() == pytest.approx(4.5 * nll(td, td["is_exp"]), rel=1e-5)
+    # D_col rows clipped to d = 0.9 (weight 9) join in: 4.5 x BC(D_exp) + 9 x BC(D_col)
     td = _batch(0.0, 5.0)
     la, _ = loss.actor_loss(td.clone())
-    assert la.item() == pytest.approx(7.0 * nll(td, td["is_exp"]) + 9.0 * nll(td, ~td["is_exp"]), rel=1e-5)
+    assert la.item() == pytest.approx(4.5 * nll(td, td["is_exp"]) + 9.0 * nll(td, ~td["is_exp"]), rel=1e-5)
     # the D_col rows below d = 0.5 get no gradient: the actor loss of a batch without expert rows is 0
     td = _batch(-5.0, -5.0)
     td["is_exp"][:] = False
@@ -105,8 +106,10 @@ def test_discriminator_loss_values_at_constructed_outputs():
 
 
 def test_short_run_separates_exp_from_col_rows(tmp_path, data):
+    # the discriminator stepped at every update, both Adams at 3e-4 (DWBC's defaults: every 100, 1e-4)
     cfg = TrainConfig(method="dwbc", run_dir=str(tmp_path / "d"), steps=200, progress=False, steps_per_epoch=100,
-                      checkpoint_every=2, log_every=100, hidden=(32, 32), batch_size=64)  # fmt: skip
+                      checkpoint_every=2, log_every=100, hidden=(32, 32), batch_size=64, dwbc_discriminator_every=1,
+                      dwbc_discriminator_lr=3e-4, dwbc_actor_lr=3e-4)  # fmt: skip
     res = train(cfg, data)
     run = Run(cfg, data, torch.device("cpu"))
     run.load_state_dict(torch.load(tmp_path / "d" / "checkpoints" / "ckpt_00000200.pt", weights_only=True), "ckpt")
@@ -122,7 +125,9 @@ def test_short_run_separates_exp_from_col_rows(tmp_path, data):
 
 @pytest.mark.parametrize("fused", [False, True])
 def test_kill_and_resume_equals_uninterrupted(tmp_path, data, fused):
-    sd_a, sd_b, a, b, cfg_b = kill_and_resume(tmp_path, data, method="dwbc", steps=60, seed=3, fused=fused, **TINY)
+    # the discriminator steps at multiples of 3: the resumed run (from step 40) must count from the checkpoint
+    sd_a, sd_b, a, b, cfg_b = kill_and_resume(tmp_path, data, method="dwbc", steps=60, seed=3, fused=fused,
+                                              dwbc_discriminator_every=3, **TINY)  # fmt: skip
     assert b.resumed_from == 40 and b.step == 60
     assert sd_a["loss"].keys() == sd_b["loss"].keys()
     assert any(k.startswith("discriminator_network_params") for k in sd_a["loss"])
@@ -135,7 +140,7 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path, data, fused):
 
 def test_a_stack_of_seeds_resumes_and_matches_single_fused_runs(tmp_path, data):
     """train_seeds(vectorized=True): K DWBC runs in one fused stack (StackedDWBC), killed and resumed."""
-    cfg = TrainConfig(method="dwbc", steps=40, run_dir=str(tmp_path / "v"), **TINY)
+    cfg = TrainConfig(method="dwbc", steps=40, run_dir=str(tmp_path / "v"), dwbc_discriminator_every=3, **TINY)
     calls = []
 
     def kill(step, losses):
@@ -155,10 +160,52 @@ def test_a_stack_of_seeds_resumes_and_matches_single_fused_runs(tmp_path, data):
         assert max((sa[k] - sb[k]).abs().max().item() for k in sa) < 1e-4
 
 
-def test_discriminator_learning_rate_is_its_own(data):
-    run = Run(TrainConfig(method="dwbc", dwbc_discriminator_lr=1e-3, **TINY), data, torch.device("cpu"))
-    assert run.optim["discriminator"].param_groups[0]["lr"] == 1e-3 and run.optim["actor"].param_groups[0]["lr"] == 3e-4
+def test_learning_rates_are_dwbcs_own(data):
+    run = Run(TrainConfig(method="dwbc", **TINY), data, torch.device("cpu"))  # DWBC's defaults, not lr = 3e-4
+    assert run.optim["discriminator"].param_groups[0]["lr"] == 1e-4 and run.optim["actor"].param_groups[0]["lr"] == 1e-4
+    run = Run(TrainConfig(method="dwbc", dwbc_discriminator_lr=1e-3, dwbc_actor_lr=2e-4, **TINY), data,
+              torch.device("cpu"))  # fmt: skip
+    assert run.optim["discriminator"].param_groups[0]["lr"] == 1e-3 and run.optim["actor"].param_groups[0]["lr"] == 2e-4
     assert run.actor_rb is None  # the actor reuses the balanced critic batch
+
+
+def test_defaults_are_the_released_codes():
+    cfg = TrainConfig(method="dwbc")
+    loss = DWBCLoss(make_actor(6, [0.0, -1.5708], [0.5, 1.5708]), _constructed_loss().discriminator_network)
+    assert (cfg.dwbc_alpha, cfg.dwbc_eta, cfg.dwbc_discriminator_every) == (7.5, 0.5, 100)
+    assert (loss.alpha, loss.eta, loss.pu_learning) == (7.5, 0.5, False)
+    assert (cfg.dwbc_actor_lr, cfg.dwbc_discriminator_lr, cfg.dwbc_pu_learning) == (1e-4, 1e-4, False)
+
+
+def test_log_pi_reaches_the_discriminator_clipped_and_scaled():
+    # two action dimensions: log pi clipped to [-40, 20], then (log pi + 40) / 60
+    x = torch.tensor([-1000.0, -40.0, -10.0, 0.0, 20.0, 50.0])
+    assert scaled_log_pi(x, 2).tolist() == pytest.approx([0.0, 0.0, 0.5, 40 / 60, 1.0, 1.0])
+    loss = _constructed_loss()
+    with torch.no_grad():  # a discriminator reading only its log-pi input: d = clip(sigmoid(scaled log pi))
+        for k, p in loss.discriminator_network_params.flatten_keys().items():
+            p.zero_()
+            if k.endswith("weight"):
+                p[0, -1] = 1.0
+    td = _batch(0.0, 0.0)
+    d = loss.discriminator(td, log_pi=torch.full((16,), -10.0))
+    assert d.tolist() == pytest.approx([torch.sigmoid(torch.tensor(0.5)).item()] * 16)
+    d = loss.discriminator(td, log_pi=torch.full((16,), 1e6))  # a huge log pi is read as 1, not 1e6
+    assert d.tolist() == pytest.approx([torch.sigmoid(torch.tensor(1.0)).item()] * 16)
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_the_discriminator_steps_once_every_n_updates_and_the_policy_every_update(tmp_path, data, fused):
+    cfg = TrainConfig(method="dwbc", steps=10, run_dir=str(tmp_path / "r"), fused=fused, dwbc_discriminator_every=4,
+                      **dict(TINY, checkpoint_every=1))  # fmt: skip
+    res = train(cfg, data)
+    ckpt = torch.load(res.run_dir / "checkpoints" / "ckpt_00000010.pt", weights_only=True)
+    if fused:  # the stacked Adam state: one step counter per optimiser
+        disc_steps, actor_steps = ({float(ckpt["fused"]["optim"][n]["step"])} for n in ("discriminator", "actor"))
+    else:  # torch.optim.Adam: one counter per parameter
+        disc_steps, actor_steps = ({float(s["step"]) for s in ckpt["optim"][n]["state"].values()}
+                                   for n in ("discriminator", "actor"))  # fmt: skip
+    assert disc_steps == {2.0} and actor_steps == {10.0}  # at updates 4 and 8; the policy at all 10
 
 
 def test_bad_input_one_line_errors(data):
@@ -170,5 +217,9 @@ def test_bad_input_one_line_errors(data):
         DWBCLoss(loss.actor_network, loss.discriminator_network, alpha=0.0)
     with pytest.raises(ValueError, match="dwbc_eta"):
         TrainConfig(method="dwbc", dwbc_eta=-1.0).validate()
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="dwbc_discriminator_every") as err:
+            TrainConfig(method="dwbc", dwbc_discriminator_every=bad).validate()
+        assert "\n" not in str(err.value)
     with pytest.raises(ValueError, match="D_col is empty"):
         Run(TrainConfig(method="dwbc", **TINY), {"exp": data["exp"]}, torch.device("cpu"))

@@ -101,9 +101,11 @@ def test_actor_weights_switch_branch_exactly_where_v_h_crosses_zero():
     # in a feasible state an action with Q_h > 0 gets weight 0; Q_h = 0 is still feasible
     w, _ = loss.actor_weights(_batch([0.0, 0.0, -2.0], q_h=torch.tensor([tiny, 0.0, 0.5]), adv=0.0))
     assert w.tolist() == [0.0, 1.0, 0.0]
-    # an infeasible state's weight is at least 1 even for the least safe action (Q_h far above V_h)
-    w, _ = loss.actor_weights(_batch([0.5], q_h=20.0, adv=5.0))
-    assert w.tolist() == [1.0]
+    # in an infeasible state an action far less safe than V_h (Q_h - V_h = 19.5) gets next to no weight,
+    # exp(-97.5) ~ 4e-43 (FISOR's clamp from 0, not 1), one safer than V_h (Q_h - V_h = -0.1) e^0.5
+    w, _ = loss.actor_weights(_batch([0.5, 0.5], q_h=torch.tensor([20.0, 0.4]), adv=5.0))
+    assert 0.0 <= w[0].item() < 1e-30
+    assert w[1].item() == pytest.approx(math.exp(0.5), rel=1e-6)
 
 
 def test_feasibility_weights_elementwise():
@@ -116,7 +118,7 @@ def test_feasibility_weights_elementwise():
 
 def test_actor_loss_is_bc_in_infeasible_states_at_unit_weight_and_zero_when_actions_leave_the_feasible_set():
     loss = _constructed_loss()
-    td = _batch([0.5] * 8, q_h=0.5, adv=3.0)  # infeasible, V_h = Q_h: weight clamp(e^0, 1, 150) = 1
+    td = _batch([0.5] * 8, q_h=0.5, adv=3.0)  # infeasible, V_h = Q_h: weight min(e^0, 150) = 1
     td["action"] = torch.rand(8, 2, generator=torch.Generator().manual_seed(0)) * torch.tensor([0.5, 3.0]) - \
         torch.tensor([0.0, 1.5])  # fmt: skip
     bc = BCLoss(loss.actor_network)
@@ -209,7 +211,7 @@ def test_bad_input_one_line_errors(data):
     with pytest.raises(ValueError, match="feasibility_expectile"):
         _constructed_loss(feasibility_expectile=1.0)
     with pytest.raises(ValueError, match="feasibility_max_weight"):
-        TrainConfig(method="fisor", feasibility_max_weight=0.5).validate()
+        TrainConfig(method="fisor", feasibility_max_weight=0.0).validate()
     with pytest.raises(ValueError, match="feasibility_expectile"):
         TrainConfig(method="fisor", feasibility_expectile=0.0).validate()
     no_cost = {k: v.exclude(("next", "collision")) for k, v in data.items()}

@@ -15,7 +15,8 @@ from fanav_trl.learn.training import Run, TrainConfig, synthetic_rows, train, tr
 
 torch.set_num_threads(1)
 
-SMALL = dict(hidden=(32, 32), batch_size=32, ratio=0.1, progress=False)
+# DWBC's discriminator steps at every update here (default: every 100); fused-vs-reference: every 2
+SMALL = dict(hidden=(32, 32), batch_size=32, ratio=0.1, progress=False, dwbc_discriminator_every=1)
 TINY = dict(SMALL, steps_per_epoch=10, checkpoint_every=2, log_every=10)
 
 
@@ -36,16 +37,18 @@ def _max_diff(a: dict, b: dict) -> float:
     return max((a[k] - b[k]).abs().max().item() for k in a)
 
 
-def _reference_step(run, mix, act):
-    """The reference Algorithm-1 step of training.ReferenceEngine on given (prepared) batches."""
+def _reference_step(run, mix, act, step: int = 1):
+    """The reference Algorithm-1 step of training.ReferenceEngine on given (prepared) batches; a phase
+    with ``phase_every`` N steps its optimiser only when ``step`` is a multiple of N."""
     loss, opt = run.loss, run.optim
     out = {}
     if mix is not None:
         for name in run.spec.phases:
             lo, _ = getattr(loss, f"{name}_loss")(mix)
-            opt[name].zero_grad(set_to_none=True)
-            lo.backward()
-            opt[name].step()
+            if run.spec.steps_phase(name, run.cfg, step):
+                opt[name].zero_grad(set_to_none=True)
+                lo.backward()
+                opt[name].step()
             out[f"loss_{name}"] = lo.item()
         if run.updater is not None:
             run.updater.step()
@@ -65,7 +68,8 @@ def _reference_step(run, mix, act):
     ],
 )  # fmt: skip
 def test_fused_equals_reference_update_on_the_same_batches(data, method, actor_batch):
-    cfg = TrainConfig(method=method, actor_batch=actor_batch, reward_scale=0.5, **SMALL)
+    small = dict(SMALL, dwbc_discriminator_every=2)  # DWBC's discriminator steps at steps 2 and 4 only
+    cfg = TrainConfig(method=method, actor_batch=actor_batch, reward_scale=0.5, **small)
     ref = Run(cfg, data, torch.device("cpu"))
     eng = StackedIQL.from_runs([ref])  # same initial parameters as the reference run
     store = FusedData.from_run(ref)
@@ -76,7 +80,7 @@ def test_fused_equals_reference_update_on_the_same_batches(data, method, actor_b
         act = ref.prep(ref.actor_rb.sample()) if ref.actor_rb is not None else None
         if mix is not None and actor_batch == "shared":
             assert (~mix["is_exp"]).sum() > 0  # the masked mixed batch really holds col rows
-        want = _reference_step(ref, mix, act)
+        want = _reference_step(ref, mix, act, step)
         got = eng.step(
             None if mix is None else store.from_tensordict(mix, low=lo, high=hi),
             None if act is None else store.from_tensordict(act, low=lo, high=hi),
@@ -233,13 +237,13 @@ def test_dwbc_clip_and_pu_learning_equal_the_reference():
     fused_run = Run(cfg, data, torch.device("cpu"))
     lo, hi = cfg.action_low, cfg.action_high
     clipped = []
-    for _ in range(4):
+    for step in range(1, 5):
         mix = ref.prep(ref.critic_rb.sample())
         b = store.from_tensordict(mix, low=lo, high=hi)
         with torch.no_grad():
             sig, _, _ = eng._discriminate(eng.disc, b.sa, eng._log_prob(eng.actor, b.obs, b.u, b.logdet, keep=False)[0])
         clipped.append(float((sig > 0.9).float().mean()))
-        want = _reference_step(ref, mix, None)
+        want = _reference_step(ref, mix, None, step)
         got = eng.step(b, None)
         for k, v in want.items():
             assert float(got[k][0]) == pytest.approx(v, rel=1e-5, abs=1e-6), k

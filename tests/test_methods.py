@@ -50,7 +50,9 @@ def test_the_four_methods_as_the_paper_defines_them_and_the_two_peers():
     }  # fmt: skip
     assert METHODS["fisor"].loss is FeasibilityIQLLoss and METHODS["fisor"].has_critic  # V, twin Q for diagnostics
     assert METHODS["dwbc"].loss is DWBCLoss and not METHODS["dwbc"].has_critic
-    assert METHODS["dwbc"].phase_lr == {"discriminator": "dwbc_discriminator_lr", "actor": "lr"}
+    assert METHODS["dwbc"].phase_lr == {"discriminator": "dwbc_discriminator_lr", "actor": "dwbc_actor_lr"}
+    assert METHODS["dwbc"].phase_every == {"discriminator": "dwbc_discriminator_every"}
+    assert METHODS["iql_ca"].phase_every == {"value": None, "qvalue": None}
 
 
 @pytest.mark.parametrize("fused", [False, True])

@@ -2,10 +2,13 @@ r"""Discriminator-weighted behaviour cloning (:class:`DWBCLoss`) with D_exp as t
 as the other set.
 
 Taken from DWBC (Xu, Zhan, Yin, Qin, "Discriminator-Weighted Offline Imitation Learning from
-Suboptimal Demonstrations", ICML 2022; ``ryanxhr/DWBC``, ``algos/DWBC.py`` and ``main.py``):
+Suboptimal Demonstrations", ICML 2022; ``ryanxhr/DWBC`` at a1e9d8a, its released code: ``algos/DWBC.py``
+and ``main.py``):
 
-* a discriminator ``d(s, a, log pi(a|s))`` (the policy's log-likelihood of the action, detached, is
-  an input), squashed by a sigmoid and clipped to ``[0.1, 0.9]``, trained by cross-entropy with the
+* a discriminator ``d(s, a, log pi(a|s))`` (the policy's log-likelihood of the action, detached and
+  clipped to ``[-20, 10]`` per action dimension, then scaled to ``[0, 1]``: :func:`scaled_log_pi`, the
+  reference's ``LOG_PI_NORM_MIN / MAX``), squashed by a sigmoid and clipped to ``[0.1, 0.9]``, trained
+  by cross-entropy with the
   expert rows as positives and the other rows as negatives:
   ``-mean_exp log d - mean_col log(1 - d)``; with ``pu_learning`` (positive-unlabeled) the expert
   term is ``eta * mean_exp(-log d + log(1 - d))``;
@@ -14,27 +17,34 @@ Suboptimal Demonstrations", ICML 2022; ``ryanxhr/DWBC``, ``algos/DWBC.py`` and `
   ``alpha * bc - corr_e``) and ``w_col = d / (1 - d)`` where ``d >= 0.5``, else ``0`` (its
   ``1 / (1 - d) - 1`` with ``d < 0.5`` set to 0): a D_col row is imitated only as far as the
   discriminator takes it for expert data;
-* defaults ``alpha = 10`` (``main.py`` and every run of ``run_dwbc.sh``), ``eta = 0.5``,
-  ``pu_learning=False`` (``main.py``'s default), discriminator Adam at 3e-4, one batch half expert
-  and half other rows (the reference samples 256 of each).
+* the reference's defaults: ``alpha = 7.5``, ``eta = 0.5``, policy and discriminator Adam at 1e-4,
+  and the discriminator stepped once every 100 updates (``d_update_num``; the policy every update,
+  weighted by the discriminator as it stands); one batch half expert and half other rows (the reference
+  samples 256 of each).
 
 What is changed:
 
+* ``pu_learning`` is off by default (the reference's is on): its other set (random or replay data plus
+  held-out expert trajectories) is unlabelled and holds expert data, whereas D_col holds only the
+  collision episodes, disjoint from D_exp, so the plain cross-entropy fits it (``pu_learning=True`` gives
+  the reference's loss, up to the constant factor ``eta``);
+
 * the policy is the TanhNormal actor of :mod:`fanav_trl.learn.models` and ``log pi`` its joint
-  log-likelihood (one number per row; the reference feeds the per-dimension log-densities of its
-  tanh-Gaussian, ``[B, A]``, to the discriminator);
+  log-likelihood (one number per row, its clip range the per-dimension one times the action size;
+  the reference feeds the per-dimension log-densities of its tanh-Gaussian, ``[B, A]``, to the
+  discriminator);
 * the discriminator is one MLP over ``cat(s, a, log pi)`` of the run's ``hidden`` sizes (the
   reference: two 128-unit branches for ``(s, a)`` and ``log pi``, then 256 units), TorchRL's
   default initialisation;
 * the policy weights are computed with the discriminator after its step of the same update (the
-  reference reuses the outputs from before it); the policy's Adam has no weight decay (the
-  reference: 1e-3), like this package's BC and IQL actors;
+  reference reuses the outputs from before it; between discriminator steps the two are the same); the
+  policy's Adam has no weight decay (the reference: 5e-3), like this package's BC and IQL actors;
 * both sets come in one batch of ``B`` rows (``critic_data="balanced"``: ``B / 2`` of each), the
   expert rows marked by ``is_exp``.
 
 :func:`dwbc_weights` is monotone (non-decreasing) in ``d`` on the other set; on the expert set it is
-symmetric about ``d = 0.5``, where it peaks at ``alpha - 1 - 4 eta`` (7 at the defaults), and reaches
-``alpha - 1 - eta / 0.09`` (3.44) at the clip bounds.
+symmetric about ``d = 0.5``, where it peaks at ``alpha - 1 - 4 eta`` (4.5 at the defaults), and reaches
+``alpha - 1 - eta / 0.09`` (0.94) at the clip bounds.
 """
 
 from __future__ import annotations
@@ -53,11 +63,19 @@ from fanav_trl.keys import ACTION, IS_EXP, OBSERVATION
 from fanav_trl.learn.losses import masked_mean
 from fanav_trl.learn.models import check_hidden
 
-__all__ = ["DWBCLoss", "dwbc_weights", "make_discriminator", "D_CLIP", "D_THRESHOLD", "LOG_PI"]
+__all__ = ["DWBCLoss", "dwbc_weights", "scaled_log_pi", "make_discriminator", "D_CLIP", "D_THRESHOLD", "LOG_PI",
+           "LOG_PI_RANGE"]
 
 D_CLIP = (0.1, 0.9)  # the discriminator's output clip (reference)
 D_THRESHOLD = 0.5  # other-set rows with d below it get weight 0 (reference)
 LOG_PI = "action_log_prob"  # the discriminator's log pi(a|s) input, written by the loss
+LOG_PI_RANGE = (-20.0, 10.0)  # the clip of log pi per action dimension before scaling to [0, 1] (reference)
+
+
+def scaled_log_pi(log_pi: Tensor, act_dim: int) -> Tensor:
+    """The discriminator's input: ``log pi`` clipped to ``act_dim x LOG_PI_RANGE``, scaled to ``[0, 1]``."""
+    lo, hi = LOG_PI_RANGE[0] * act_dim, LOG_PI_RANGE[1] * act_dim
+    return (log_pi.clamp(lo, hi) - lo) / (hi - lo)
 
 
 def dwbc_weights(d: Tensor, expert: Tensor, *, alpha: float, eta: float) -> Tensor:
@@ -86,9 +104,9 @@ class DWBCLoss(LossModule):
         actor_network: the TanhNormal actor (:func:`~fanav_trl.learn.models.make_actor`).
         discriminator_network: reads ``observation``, ``action`` and ``action_log_prob`` ``[B, 1]``
             and writes ``discriminator_logit`` ``[B, 1]`` (:func:`make_discriminator`).
-        alpha: the BC weight of the expert rows (reference: 10).
+        alpha: the BC weight of the expert rows (reference: 7.5).
         eta: the expert-term weight (reference: 0.5; also the PU class prior).
-        pu_learning: positive-unlabeled discriminator loss (reference default: False).
+        pu_learning: positive-unlabeled discriminator loss (the reference's default; here off, module doc).
 
     Keys (``set_keys``): ``action``, ``expert`` (bool ``[B]`` or ``[B, 1]``, default ``"is_exp"``: rows of
     the expert set; the others form the other set), ``log_prob`` (written: ``log pi(a|s)``, detached).
@@ -133,7 +151,8 @@ class DWBCLoss(LossModule):
     # the engines' update protocol (fanav_trl.learn.methods); fused: fanav_trl.learn.fused.StackedDWBC
     update_phases = ("discriminator",)
     fused_update = "dwbc"
-    phase_lr = {"discriminator": "dwbc_discriminator_lr"}
+    phase_lr = {"discriminator": "dwbc_discriminator_lr", "actor": "dwbc_actor_lr"}
+    phase_every = {"discriminator": "dwbc_discriminator_every"}  # the optimiser steps once every N updates
 
     actor_network: ProbabilisticTensorDictSequential
     actor_network_params: TensorDictParams
@@ -147,12 +166,12 @@ class DWBCLoss(LossModule):
         actor_network: ProbabilisticTensorDictSequential,
         discriminator_network: TensorDictModule,
         *,
-        alpha: float = 10.0,
+        alpha: float = 7.5,
         eta: float = 0.5,
         pu_learning: bool = False,
     ):
         if not (alpha > 0 and eta >= 0):
-            raise ValueError(f"DWBCLoss needs alpha > 0 and eta >= 0 (got alpha={alpha}, eta={eta}); DWBC: 10, 0.5")
+            raise ValueError(f"DWBCLoss needs alpha > 0 and eta >= 0 (got alpha={alpha}, eta={eta}); DWBC: 7.5, 0.5")
         super().__init__()
         self.alpha, self.eta, self.pu_learning = float(alpha), float(eta), bool(pu_learning)
         self.convert_to_functional(actor_network, "actor_network", create_target_params=False)
@@ -188,13 +207,15 @@ class DWBCLoss(LossModule):
         return dist.log_prob(tensordict.get(self.tensor_keys.action))
 
     def discriminator(self, tensordict: TensorDictBase, log_pi: Tensor | None = None) -> Tensor:
-        """``d(s, a, log pi)`` ``[B]`` in ``[0.1, 0.9]`` (``log_pi`` default: the current policy's, detached)."""
+        """``d(s, a, log pi)`` ``[B]`` in ``[0.1, 0.9]`` (``log_pi`` default: the current policy's, detached;
+        the network reads it through :func:`scaled_log_pi`)."""
         if log_pi is None:
             with torch.no_grad():
                 log_pi = self.log_prob(tensordict)
         net = self.discriminator_network
         td = tensordict.select(*(k for k in net.in_keys if k != LOG_PI), strict=False)
-        td.set(LOG_PI, log_pi.detach().unsqueeze(-1))
+        act_dim = tensordict.get(self.tensor_keys.action).shape[-1]
+        td.set(LOG_PI, scaled_log_pi(log_pi.detach(), act_dim).unsqueeze(-1))
         with self.discriminator_network_params.to_module(net, preserve_module_state=False):
             net(td)
         return torch.sigmoid(td.get("discriminator_logit").squeeze(-1)).clamp(*D_CLIP)

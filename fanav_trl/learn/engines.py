@@ -110,12 +110,13 @@ class ReferenceEngine:
         step, loss, opt = self.step_count, run.loss, run.optim
         out: dict[str, torch.Tensor] = {}
 
-        def descend(name: str, value: torch.Tensor, optim: torch.optim.Optimizer) -> None:
+        def descend(name: str, value: torch.Tensor, optim: torch.optim.Optimizer, steps: bool = True) -> None:
             if not bool(torch.isfinite(value)):
                 raise NonFiniteLoss(name, k, step, value.item())
-            optim.zero_grad(set_to_none=True)
-            value.backward()
-            optim.step()
+            if steps:
+                optim.zero_grad(set_to_none=True)
+                value.backward()
+                optim.step()
             out[name] = value.detach()
 
         mix = None
@@ -123,7 +124,8 @@ class ReferenceEngine:
             mix = run.prep(run.critic_rb.sample())
             out["col_rows"] = torch.tensor(float(run.critic_rb.last_col_count))
             for phase in run.spec.phases:
-                descend(f"loss_{phase}", getattr(loss, f"{phase}_loss")(mix)[0], opt[phase])
+                descend(f"loss_{phase}", getattr(loss, f"{phase}_loss")(mix)[0], opt[phase],
+                        run.spec.steps_phase(phase, run.cfg, step))  # fmt: skip
             if run.updater is not None:
                 run.updater.step()
         batch = run.prep(run.actor_rb.sample()) if run.actor_rb is not None else mix

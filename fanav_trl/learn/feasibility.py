@@ -16,8 +16,9 @@ Diffusion Model", ICLR 2024; ``ZhengYinan-AIR/FISOR``, ``jaxrl5/agents/fisor/fis
   expectile (weight ``tau_h`` where ``Q_h - V_h < 0``, else ``1 - tau_h``; ``tau_h = 0.9``), so
   ``V_h`` approaches the lowest -- the most feasible -- Q_h of the data's actions;
 * the actor weights (FISOR's ``actor_objective="feasibility"``): in infeasible states
-  (``V_h > 0``) ``clamp(exp(beta_h (V_h - Q_h)), 1, 150)`` (``beta_h = 5``, ``cost_ub = 150``:
-  every action counts, the safer ones more); in feasible states ``clamp(exp(beta (Q_r - V_r)), max=100)``
+  (``V_h > 0``) ``clamp(exp(beta_h (V_h - Q_h)), 0, 150)`` (``beta_h = 5``, ``cost_ub = 150``: the
+  actions safer than ``V_h`` count most, the unsafe ones next to nothing; FISOR's code since 6164990, its
+  first commit clamped at 1 from below); in feasible states ``clamp(exp(beta (Q_r - V_r)), max=100)``
   for actions with ``Q_h <= 0`` and ``0`` for actions that leave the feasible set.
 
 What is changed, and why:
@@ -70,12 +71,12 @@ def feasibility_weights(
 ) -> tuple[Tensor, Tensor]:
     """FISOR's piecewise actor weights and the infeasible-state flag, elementwise.
 
-    ``infeasible = v_h > 0``; there ``clamp(exp(feasibility_temperature * (v_h - q_h)), 1,
+    ``infeasible = v_h > 0``; there ``min(exp(feasibility_temperature * (v_h - q_h)),
     feasibility_max_weight)``; elsewhere ``min(exp(temperature * advantage), 100)`` where ``q_h <= 0``
     and ``0`` where ``q_h > 0`` (an action that leaves the feasible set).
     """
     infeasible = v_h > 0
-    w_h = torch.exp((v_h - q_h) * feasibility_temperature).clamp(1.0, feasibility_max_weight)
+    w_h = torch.exp((v_h - q_h) * feasibility_temperature).clamp_max(feasibility_max_weight)
     w_r = torch.exp(advantage * temperature).clamp_max(MAX_REWARD_WEIGHT)
     w_feasible = torch.where(q_h <= 0, w_r, torch.zeros((), dtype=w_r.dtype, device=w_r.device))
     return torch.where(infeasible, w_h, w_feasible), infeasible
@@ -175,7 +176,7 @@ class FeasibilityIQLLoss(IQLLoss):
         for name, v, ok, why in (
             ("feasibility_expectile", feasibility_expectile, 0 < feasibility_expectile < 1, "in (0, 1) (FISOR: 0.9)"),
             ("feasibility_temperature", feasibility_temperature, feasibility_temperature > 0, "> 0 (FISOR: 5)"),
-            ("feasibility_max_weight", feasibility_max_weight, feasibility_max_weight >= 1, ">= 1 (FISOR: 150)"),
+            ("feasibility_max_weight", feasibility_max_weight, feasibility_max_weight > 0, "> 0 (FISOR: 150)"),
             ("cost_scale", cost_scale, cost_scale > 0, "> 0 (FISOR: 25)"),
         ):
             if not ok:

@@ -23,8 +23,9 @@ the IQL one here, every other loss declares it as class attributes):
 
 * ``update_phases``: the phases run on the critic batch, in order. Phase ``p`` is the loss's
   ``<p>_loss(batch)`` method, stepped by an Adam optimizer (named ``p``) over
-  ``loss.<p>_network_params`` at ``TrainConfig.lr`` (or the field ``phase_lr[p]`` names); its
-  logged loss is ``loss_<p>``. After them every ``target_*_params`` of the loss is soft-updated
+  ``loss.<p>_network_params`` at ``TrainConfig.lr`` (or the field ``phase_lr[p]`` names), once every
+  update (or once every N, N the field ``phase_every[p]`` names: the loss is still computed and logged
+  at every update); its logged loss is ``loss_<p>``. After them every ``target_*_params`` of the loss is soft-updated
   (``tau``), then the actor steps on ``actor_loss``. IQL: ``("value", "qvalue")``; BC: ``()``.
 * ``from_config(actor, cfg, obs_dim, act_dim)``: the loss with its networks, built from a
   :class:`~fanav_trl.learn.run.TrainConfig` (the IQL one for ``IQLLoss``: twin Q and V of
@@ -169,6 +170,18 @@ class MethodSpec:
         """Per phase, the TrainConfig field holding its learning rate (default ``"lr"``)."""
         declared = getattr(self.loss, "phase_lr", None) or {}
         return {p: declared.get(p, "lr") for p in (*self.phases, "actor")}
+
+    @property
+    def phase_every(self) -> dict[str, str | None]:
+        """Per critic-batch phase, the TrainConfig field holding N of "its optimiser steps once every N
+        updates", or None (every update)."""
+        declared = getattr(self.loss, "phase_every", None) or {}
+        return {p: declared.get(p) for p in self.phases}
+
+    def steps_phase(self, phase: str, cfg, step: int) -> bool:
+        """Whether ``phase``'s optimiser steps at update ``step`` (counted from 1) of a run with ``cfg``."""
+        field = self.phase_every[phase]
+        return field is None or step % int(getattr(cfg, field)) == 0
 
     @property
     def has_critic(self) -> bool:

@@ -80,12 +80,14 @@ class TrainConfig:
     loss_function: str = "l2"
     feasibility_expectile: float = 0.9  # reversed expectile tau_h of V_h (FISOR)
     feasibility_temperature: float = 5.0  # beta_h of the infeasible branch exp(beta_h (V_h - Q_h)) (FISOR)
-    feasibility_max_weight: float = 150.0  # that branch's clamp [1, max] (FISOR's cost_ub)
+    feasibility_max_weight: float = 150.0  # that branch's clamp [0, max] (FISOR's cost_ub)
     feasibility_cost_scale: float = 25.0  # h of a collision transition (others: -1) (FISOR's cost_scale)
-    dwbc_alpha: float = 10.0  # BC weight of the expert rows (DWBC)
+    dwbc_alpha: float = 7.5  # BC weight of the expert rows (DWBC)
     dwbc_eta: float = 0.5  # expert-term weight / PU prior (DWBC)
-    dwbc_pu_learning: bool = False  # positive-unlabeled discriminator loss (DWBC main.py default)
-    dwbc_discriminator_lr: float = 3e-4  # Adam of the discriminator (DWBC)
+    dwbc_pu_learning: bool = False  # positive-unlabeled discriminator loss (DWBC: on; off here: D_col has no expert)
+    dwbc_actor_lr: float = 1e-4  # Adam of DWBC's policy (DWBC; the other methods' actors use lr)
+    dwbc_discriminator_lr: float = 1e-4  # Adam of the discriminator (DWBC)
+    dwbc_discriminator_every: int = 100  # the discriminator steps once every N updates (DWBC's d_update_num)
     hidden: tuple[int, ...] = (256, 256)
     reward_scale: float = 1.0  # rewards are multiplied by this before every loss
     crash_oversample: int = 1  # crash transitions (terminal rows of D_col) count this many times in D_col
@@ -130,7 +132,7 @@ class TrainConfig:
             bad("ratio", "must be in [0, 1] or 'natural'")
         for name in (
             "lr", "tau", "reward_scale", "feasibility_temperature", "feasibility_cost_scale", "dwbc_alpha",
-            "dwbc_discriminator_lr",
+            "dwbc_actor_lr", "dwbc_discriminator_lr",
         ):
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 bad(name, "must be a positive finite number")
@@ -140,12 +142,15 @@ class TrainConfig:
             bad("expectile", "must be in (0, 1) (the paper uses 0.7)")
         if not (0 < self.feasibility_expectile < 1):
             bad("feasibility_expectile", "must be in (0, 1) (FISOR uses 0.9)")
-        if not (self.feasibility_max_weight >= 1 and math.isfinite(self.feasibility_max_weight)):
-            bad("feasibility_max_weight", "must be a finite number >= 1 (FISOR uses 150)")
+        if not (self.feasibility_max_weight > 0 and math.isfinite(self.feasibility_max_weight)):
+            bad("feasibility_max_weight", "must be a finite number > 0 (FISOR uses 150)")
         if not (self.dwbc_eta >= 0 and math.isfinite(self.dwbc_eta)):
             bad("dwbc_eta", "must be a finite number >= 0 (DWBC uses 0.5)")
         if not (0 <= self.action_margin < 0.5):
             bad("action_margin", "must be in [0, 0.5)")
+        every = self.dwbc_discriminator_every
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            bad("dwbc_discriminator_every", "must be an int >= 1 (DWBC uses 100; 1 = every update)")
         if isinstance(self.crash_oversample, bool) or not isinstance(self.crash_oversample, int):
             bad("crash_oversample", "must be an int >= 1")
         if self.crash_oversample < 1:

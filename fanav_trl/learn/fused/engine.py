@@ -11,7 +11,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from fanav_trl.learn.dwbc import D_CLIP, dwbc_weights
+from fanav_trl.learn.dwbc import D_CLIP, dwbc_weights, scaled_log_pi
 from fanav_trl.learn.feasibility import feasibility_weights
 from fanav_trl.learn.fused.mlp import (
     flat_params,
@@ -619,17 +619,24 @@ class StackedDWBC(StackedIQL):
     """K DWBC runs (:class:`~fanav_trl.learn.dwbc.DWBCLoss`) updated together, on the critic batch
     (half D_exp, half D_col rows).
 
-    The discriminator step (cross-entropy of ``d = clip(sigmoid(f(s, a, log pi)), 0.1, 0.9)`` with the
-    expert rows as positives; ``log pi`` of the current actor, a constant), then the actor step on the
+    The discriminator step (cross-entropy of ``d = clip(sigmoid(f(s, a, scaled log pi)), 0.1, 0.9)`` with
+    the expert rows as positives; ``log pi`` of the current actor, a constant, through
+    :func:`~fanav_trl.learn.dwbc.scaled_log_pi`; its Adam steps once every ``discriminator_every``
+    updates, the loss is computed at every one), then the actor step on the
     same rows with :func:`~fanav_trl.learn.dwbc.dwbc_weights` of the stepped discriminator: the mean of
     ``-w log pi`` over the expert rows plus that over the other rows. The clip passes no gradient
     outside ``[0.1, 0.9]``, as ``torch.clamp`` does.
     """
 
     def __init__(self, actor_params, *, disc_params, alpha: float, eta: float, pu_learning: bool,
-                 discriminator_lr: float, **kw):  # fmt: skip
+                 discriminator_lr: float, act_dim: int, actor_lr: float | None = None,
+                 discriminator_every: int = 1, **kw):  # fmt: skip
         self.alpha, self.eta, self.pu_learning = float(alpha), float(eta), bool(pu_learning)
+        self.act_dim, self.discriminator_every = int(act_dim), int(discriminator_every)
         super().__init__(actor_params, **kw)
+        if actor_lr is not None:  # before the first step: the fast Adam path reads the group's lr then
+            for group in self.opt["actor"].param_groups:
+                group["lr"] = float(actor_lr)
         self.disc = _on(stack_linear(disc_params, None), self.device)
         self.opt["discriminator"] = _adam(self.disc, float(discriminator_lr))
         self.dtypes["disc"] = layer_dtypes(self.disc, self.lowp_dtype, self.device)
@@ -644,14 +651,18 @@ class StackedDWBC(StackedIQL):
             eta=loss.eta,
             pu_learning=loss.pu_learning,
             discriminator_lr=runs[0].optim["discriminator"].param_groups[0]["lr"],
+            act_dim=len(runs[0].cfg.action_low),
+            actor_lr=runs[0].optim["actor"].param_groups[0]["lr"],
+            discriminator_every=int(getattr(runs[0].cfg, runs[0].spec.phase_every["discriminator"])),
         )
 
     def _pairs(self, loss) -> list:
         return super()._pairs(loss) + [(self.disc, loss.discriminator_network_params, None)]
 
     def _discriminate(self, disc, sa, log_prob, keep: bool = False):
-        """(``sigmoid`` of the logit, ``d`` clipped to ``D_CLIP``, saved) on ``cat(s, a, log pi)``."""
-        logit, saved = mlp_forward(disc, self.dtypes["disc"], torch.cat([sa, log_prob.unsqueeze(-1)], -1), keep=keep)
+        """(``sigmoid`` of the logit, ``d`` clipped to ``D_CLIP``, saved) on ``cat(s, a, scaled log pi)``."""
+        x = torch.cat([sa, scaled_log_pi(log_prob, self.act_dim).unsqueeze(-1)], -1)
+        logit, saved = mlp_forward(disc, self.dtypes["disc"], x, keep=keep)
         sig = torch.sigmoid(logit.squeeze(-1))
         return sig, sig.clamp(*D_CLIP), saved
 
@@ -700,7 +711,8 @@ class StackedDWBC(StackedIQL):
         self.step_count += 1
         args = (mix.sa, mix.obs, mix.u, mix.logdet, mix.is_exp)
         ld, gd, log_prob, ctx = self._run_phase("discriminator", self.actor, self.disc, *args)
-        self._adam_step("discriminator", gd)
+        if int(self.step_count) % self.discriminator_every == 0:
+            self._adam_step("discriminator", gd)
         la, ent, ga = self._run_phase("dwbc_actor", self.disc, mix.sa, log_prob, ctx, mix.is_exp)
         self._adam_step("actor", ga)
         if self.device.type == "cpu" and int(self.step_count) % DENORMAL_FLUSH_EVERY == 0:
