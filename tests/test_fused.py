@@ -166,7 +166,7 @@ def test_compiled_step_equals_eager_step(data, precision, monkeypatch):
     tol = dict(rel=1e-5, abs=1e-6) if precision == "fp32" else dict(rel=2e-2, abs=2e-3)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a compile failure (eager fallback) would fail the test
-        for _ in range(3):
+        for _ in range(4):
             mix, act = sampler.sample()
             a, b = eager.step(mix, act), compiled.step(mix, act)
             for name in ("loss_value", "loss_qvalue", "loss_actor"):
@@ -255,7 +255,9 @@ def test_dwbc_clip_and_pu_learning_equal_the_reference():
 @pytest.mark.parametrize("method", ["fisor", "dwbc"])
 def test_compiled_peer_phase_sets_equal_eager(data, method):
     """torch.compile of the FISOR-style and DWBC phases == their eager phases (fp32; the full preset compiles)."""
-    cfgs = [TrainConfig(method=method, seed=s, **dict(SMALL, hidden=(64, 64))) for s in (0, 1)]
+    # DWBC's discriminator steps at updates 2 and 4: both its phase pairs run compiled
+    small = dict(SMALL, hidden=(64, 64), dwbc_discriminator_every=2)
+    cfgs = [TrainConfig(method=method, seed=s, **small) for s in (0, 1)]
     eager, compiled = (
         StackedIQL.from_runs([Run(c, data, torch.device("cpu")) for c in cfgs], compile=c) for c in (False, True)
     )
@@ -264,7 +266,7 @@ def test_compiled_peer_phase_sets_equal_eager(data, method):
     sampler = StackedSampler.from_runs(runs, FusedData.from_run(runs[0]))
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a compile failure (eager fallback) would fail the test
-        for _ in range(3):
+        for _ in range(4):
             mix, act = sampler.sample()
             a, b = eager.step(mix, act), compiled.step(mix, act)
             assert set(a) == set(b)

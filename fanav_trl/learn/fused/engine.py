@@ -674,34 +674,50 @@ class StackedDWBC(StackedIQL):
         tiny = torch.finfo(dtype).tiny
         return e / e.sum(-1, keepdim=True).clamp_min(tiny), o / o.sum(-1, keepdim=True).clamp_min(tiny)
 
-    def _discriminator_phase(self, actor, disc, sa, obs, u, logdet, is_exp):
-        """Cross-entropy of the discriminator: (loss [K], discriminator gradients, and the actor's
-        ``log pi`` with what its backward needs, which the actor step reuses: its parameters have not
-        moved in between)."""
-        log_prob, ctx = self._log_prob(actor, obs, u, logdet)
-        sig, d, saved = self._discriminate(disc, sa, log_prob, keep=True)
+    def _cross_entropy(self, d, is_exp):
+        """The discriminator's loss [K] at clipped outputs ``d``, and its derivatives in ``d`` per row."""
         me, mo = self._set_means(is_exp, d.dtype)
         if self.pu_learning:
             pos, d_pos = self.eta * (torch.log(1.0 - d) - torch.log(d)), -self.eta / (d * (1.0 - d))
         else:
             pos, d_pos = -torch.log(d), -1.0 / d
         neg, d_neg = -torch.log(1.0 - d), 1.0 / (1.0 - d)
-        loss = (me * pos).sum(-1) + (mo * neg).sum(-1)
+        return (me * pos).sum(-1) + (mo * neg).sum(-1), me * d_pos + mo * d_neg
+
+    def _discriminator_phase(self, actor, disc, sa, obs, u, logdet, is_exp):
+        """Cross-entropy of the discriminator: (loss [K], discriminator gradients, and the actor's
+        ``log pi`` with what its backward needs, which the actor step reuses: its parameters have not
+        moved in between)."""
+        log_prob, ctx = self._log_prob(actor, obs, u, logdet)
+        sig, d, saved = self._discriminate(disc, sa, log_prob, keep=True)
+        loss, d_loss = self._cross_entropy(d, is_exp)
         inside = (sig >= D_CLIP[0]) & (sig <= D_CLIP[1])
-        g = torch.where(inside, (me * d_pos + mo * d_neg) * sig * (1.0 - sig), 0.0)
+        g = torch.where(inside, d_loss * sig * (1.0 - sig), 0.0)
         return loss, mlp_backward(saved, g.unsqueeze(-1)), log_prob, ctx
 
-    def _dwbc_actor_phase(self, disc, sa, log_prob, ctx, is_exp):
-        """``mean_exp(-w log pi) + mean_col(-w log pi)``: (loss [K], mean -log pi [K], actor gradients),
-        with the stepped discriminator and the discriminator phase's ``log pi``."""
+    def _discriminator_eval_phase(self, actor, disc, sa, obs, u, logdet, is_exp):
+        """An update where the discriminator does not step: (its loss [K], its clipped outputs ``d``, the
+        actor's ``log pi`` and what its backward needs); no discriminator gradient is computed."""
+        log_prob, ctx = self._log_prob(actor, obs, u, logdet)
         _, d, _ = self._discriminate(disc, sa, log_prob)
+        return self._cross_entropy(d, is_exp)[0], d, log_prob, ctx
+
+    def _weighted_bc(self, d, log_prob, ctx, is_exp):
+        """``mean_exp(-w log pi) + mean_col(-w log pi)`` at discriminator outputs ``d``: (loss [K], mean
+        -log pi [K], actor gradients)."""
         me, mo = self._set_means(is_exp, d.dtype)
         c = dwbc_weights(d, is_exp, alpha=self.alpha, eta=self.eta) * (me + mo)
         loss = -(c * log_prob).sum(-1)
         return loss, -log_prob.mean(-1), self._log_prob_backward(ctx, c.unsqueeze(-1))
 
+    def _dwbc_actor_phase(self, disc, sa, log_prob, ctx, is_exp):
+        """The weighted BC step after a discriminator step: ``d`` of the stepped discriminator."""
+        _, d, _ = self._discriminate(disc, sa, log_prob)
+        return self._weighted_bc(d, log_prob, ctx, is_exp)
+
     def _eager_phases(self) -> dict:
-        return {"discriminator": self._discriminator_phase, "dwbc_actor": self._dwbc_actor_phase}
+        return {"discriminator": self._discriminator_phase, "dwbc_actor": self._dwbc_actor_phase,
+                "discriminator_eval": self._discriminator_eval_phase, "weighted_bc": self._weighted_bc}  # fmt: skip
 
     def step(self, mix: Batch | None, act: Batch | None) -> dict[str, Tensor]:
         """The discriminator step, then the actor step, both on ``mix`` (``act`` must be None)."""
@@ -710,10 +726,13 @@ class StackedDWBC(StackedIQL):
                              "actor batch")  # fmt: skip
         self.step_count += 1
         args = (mix.sa, mix.obs, mix.u, mix.logdet, mix.is_exp)
-        ld, gd, log_prob, ctx = self._run_phase("discriminator", self.actor, self.disc, *args)
         if int(self.step_count) % self.discriminator_every == 0:
+            ld, gd, log_prob, ctx = self._run_phase("discriminator", self.actor, self.disc, *args)
             self._adam_step("discriminator", gd)
-        la, ent, ga = self._run_phase("dwbc_actor", self.disc, mix.sa, log_prob, ctx, mix.is_exp)
+            la, ent, ga = self._run_phase("dwbc_actor", self.disc, mix.sa, log_prob, ctx, mix.is_exp)
+        else:  # the discriminator stands: its outputs serve the weights as they are, no gradient for it
+            ld, d, log_prob, ctx = self._run_phase("discriminator_eval", self.actor, self.disc, *args)
+            la, ent, ga = self._run_phase("weighted_bc", d, log_prob, ctx, mix.is_exp)
         self._adam_step("actor", ga)
         if self.device.type == "cpu" and int(self.step_count) % DENORMAL_FLUSH_EVERY == 0:
             self.flush_denormal_moments()
@@ -725,7 +744,10 @@ class StackedDWBC(StackedIQL):
         aw = [self.actor[0].shape[1]] + [w.shape[2] for w in self.actor[::2]]
         dw = [self.disc[0].shape[1]] + [w.shape[2] for w in self.disc[::2]]
         actor = self.K * mlp_flops(aw, batch_size, backward=True)  # one forward, shared by both steps
-        return actor + self.K * (mlp_flops(dw, batch_size, backward=True) + mlp_flops(dw, batch_size))
+        # per update on average: the discriminator's forward; at one update in N also its backward and the
+        # forward of the stepped discriminator for the weights
+        disc = mlp_flops(dw, batch_size) + mlp_flops(dw, batch_size, backward=True) / self.discriminator_every
+        return actor + int(self.K * disc)
 
 
 
