@@ -4,12 +4,17 @@ Usage::
 
     python recipes/risk_critic.py dataset=data/SEnv1_200k_own out=runs/risk_critic/SEnv1_200k_own
     python recipes/risk_critic.py dataset=data/SEnv1_200k_own steps=300 max_rows=5000 out=/tmp/risk  # smoke
+    python recipes/risk_critic.py dataset=data/SEnv1_200k_rl col_share=0.5 conservative_weight=0 \
+        next_actor=results/full/actors/bc_seed0.pt out=runs/risk_critic/bc_next   # a' = BC's action at s'
 
 Every setting is a field of :class:`Config` below (``key=value`` on the command line, read by
 :func:`fanav_trl.config.parse_config`).
 The loss is :class:`fanav_trl.learn.risk.RiskCriticLoss` (Recovery RL's target with the data's next
 action, BCE on logits, a conservative BCE-to-1 on uniform actions; see its module doc), trained with
-Adam and a soft target update.  Batches are drawn uniformly from the union of D_exp and D_col rows
+Adam and a soft target update.  ``next_actor=<actor .pt>`` (:func:`fanav_trl.learn.models.load_actor`)
+takes ``a'`` from that actor at s' instead of the data's next action (``next_exploration``:
+``deterministic``, its deterministic action, as a shield around it continues; or ``random``, a sample).
+Batches are drawn uniformly from the union of D_exp and D_col rows
 (``col_share=-1``), or with an exact share of D_col rows per batch (``col_share`` in [0, 1]).
 ``max_rows`` keeps only the first rows of each store (a small slice for smoke runs).
 
@@ -51,6 +56,7 @@ from fanav_trl.keys import (  # noqa: E402
     OBSERVATION,
 )
 from fanav_trl.learn.data import load_dataset  # noqa: E402
+from fanav_trl.learn.models import load_actor  # noqa: E402
 from fanav_trl.learn.risk import (  # noqa: E402
     RiskCritic,
     RiskCriticLoss,
@@ -73,6 +79,8 @@ class Config:
     gamma_risk: float = 0.85
     conservative_weight: float = 0.1
     num_sampled_actions: int = 1
+    next_actor: str = ""  # "": a' is the data's next action; else an actor file whose action at s' is a'
+    next_exploration: str = "deterministic"  # with next_actor: deterministic | random
     tau: float = 0.005
     col_share: float = -1.0  # -1: uniform over D_exp + D_col; else the exact D_col share of each batch
     max_rows: int = 0  # 0: all rows of each store; else its first max_rows (smoke runs)
@@ -90,6 +98,11 @@ def parse(argv: list[str]) -> Config:
         raise SystemExit(f"risk_critic.py: steps={cfg.steps} and batch_size={cfg.batch_size} must be >= 1")
     if not (cfg.col_share == -1.0 or 0.0 <= cfg.col_share <= 1.0):
         raise SystemExit(f"risk_critic.py: col_share={cfg.col_share} must be -1 (uniform) or in [0, 1]")
+    if cfg.next_exploration not in ("deterministic", "random"):
+        raise SystemExit(f"risk_critic.py: next_exploration={cfg.next_exploration!r} must be deterministic or random")
+    if cfg.next_actor and not Path(cfg.next_actor).is_file():
+        raise SystemExit(f"risk_critic.py: next_actor={cfg.next_actor} does not exist; give an actor .pt "
+                         "(e.g. results/full/actors/bc_seed0.pt) or next_actor= for the data's next action")
     return cfg
 
 
@@ -184,9 +197,18 @@ def main(argv: list[str] | None = None) -> dict:
     obs_dim = int(union.get(OBSERVATION).shape[-1])
 
     # ---- model, loss, optimizer
+    next_actor = None
+    if cfg.next_actor:
+        next_actor = load_actor(cfg.next_actor)
+        width = next(p for n, p in next_actor.named_parameters() if n.endswith("weight")).shape[-1]
+        if width != obs_dim:
+            raise SystemExit(f"risk_critic.py: next_actor={cfg.next_actor} reads {width}-float observations, "
+                             f"{cfg.dataset} holds {obs_dim}; give an actor trained on this observation")
+        next_actor.requires_grad_(False)
     loss = RiskCriticLoss(make_risk_network(obs_dim, len(low), tuple(cfg.hidden)), action_low=low, action_high=high,
                           num_risk_nets=cfg.num_risk_nets, gamma_risk=cfg.gamma_risk,
-                          conservative_weight=cfg.conservative_weight, num_sampled_actions=cfg.num_sampled_actions)
+                          conservative_weight=cfg.conservative_weight, num_sampled_actions=cfg.num_sampled_actions,
+                          actor_network=next_actor, actor_exploration=cfg.next_exploration)
     updater = SoftUpdate(loss, tau=cfg.tau)
     opt = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
     meta = {"dataset": cfg.dataset, "config": asdict(cfg)}

@@ -117,6 +117,57 @@ def test_next_actions_from_episodes_and_an_actor():
     assert torch.isfinite(loss(data)["loss_risk"])
 
 
+def test_a_deterministic_actor_continuation_is_its_deterministic_action():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    torch.manual_seed(0)
+    actor = make_actor(4, LOW, HIGH, hidden=(8,))
+    net = make_risk_network(4, 2, (8,))
+    with_actor = RiskCriticLoss(net, action_low=LOW, action_high=HIGH, actor_network=actor,
+                                actor_exploration="deterministic", conservative_weight=0.0)  # fmt: skip
+    plain = RiskCriticLoss(net, action_low=LOW, action_high=HIGH, conservative_weight=0.0)
+    plain.load_state_dict(with_actor.state_dict())  # the same risk nets and targets
+    data = synthetic_batch(4, seed=0)
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        data[("next", "action")] = actor(TensorDict({"observation": data[("next", "observation")]},
+                                                    data.batch_size))["action"]  # fmt: skip
+    # the same target as reading the actor's deterministic next action from the batch, bit for bit
+    target = with_actor(data.exclude(("next", "action")))["risk_target_mean"]
+    assert torch.equal(target, plain(data)["risk_target_mean"])
+    with pytest.raises(ValueError, match="actor_exploration must be 'random' or 'deterministic'"):
+        RiskCriticLoss(net, action_low=LOW, action_high=HIGH, actor_network=actor, actor_exploration="mean")
+
+
+def test_the_conservative_floor_on_d_exp_rows_is_w_over_1_plus_w_minus_gamma():
+    # a critic that cannot tell actions apart (here: a single logit for every input) on rows that never crash
+    # and bootstrap from themselves settles where BCE(r, gamma r) + w BCE(r, 1) is stationary: r = w / (1 + w - gamma)
+    class Constant(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.z = torch.nn.Parameter(torch.zeros(1))
+
+        def forward(self, obs, action):
+            return self.z.expand(obs.shape[:-1]).unsqueeze(-1)
+
+    from tensordict.nn import TensorDictModule
+
+    net = TensorDictModule(Constant(), in_keys=["observation", "action"], out_keys=["risk_logit"])
+    loss = RiskCriticLoss(net, action_low=LOW, action_high=HIGH, num_risk_nets=1, gamma_risk=0.85,
+                          conservative_weight=0.1)  # fmt: skip
+    updater = SoftUpdate(loss, tau=1.0)  # the target is the online net after every step
+    opt = torch.optim.Adam(loss.parameters(), lr=0.05)
+    data = synthetic_batch(16, seed=1)
+    data[("next", "collision")] = torch.zeros(*data.batch_size, 1, dtype=torch.bool)
+    data[("next", "terminated")] = torch.zeros(*data.batch_size, 1, dtype=torch.bool)
+    for _ in range(2000):
+        out = loss(data)
+        opt.zero_grad()
+        (out["loss_risk"] + out["loss_conservative"]).backward()
+        opt.step()
+        updater.step()
+    assert float(out["risk_mean"]) == pytest.approx(0.1 / (1 + 0.1 - 0.85), abs=0.01)  # 0.40
+
+
 def test_saved_critic_loads_with_weights_only_and_scores_the_same(tmp_path):
     torch.manual_seed(0)
     loss = RiskCriticLoss(make_risk_network(4, 2, (16,)), action_low=LOW, action_high=HIGH, num_risk_nets=3)
@@ -197,6 +248,33 @@ def test_risk_critic_recipe_trains_on_a_dataset_folder(tmp_path, risk_dataset):
     assert torch.load(out / "risk_critic.pt", weights_only=True)["config"]["hidden"] == [16, 16]
     with pytest.raises(SystemExit, match="col_share"):
         recipe.main([f"dataset={ds}", f"out={out}", "col_share=1.5"])
+
+
+def test_risk_critic_recipe_takes_the_next_action_from_an_actor(tmp_path, risk_dataset):
+    import json
+
+    from conftest import load_script
+
+    from fanav_trl.learn.models import save_actor
+
+    recipe = load_script("recipes/risk_critic.py", "risk_critic_recipe_actor")
+    actor_file = tmp_path / "bc.pt"
+    save_actor(make_actor(40, LOW, HIGH, hidden=(8,)), actor_file)
+    out = tmp_path / "risk"
+    args = [f"dataset={risk_dataset}", f"out={out}", "steps=10", "hidden=[16,16]", "batch_size=32", "log_every=10",
+            "save_every=10", "holdout=12", f"next_actor={actor_file}", "conservative_weight=0"]
+    recipe.main(args)
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["next_actor"] == str(actor_file) and cfg["next_exploration"] == "deterministic"
+    with pytest.raises(SystemExit, match="next_actor=.* does not exist") as err:
+        recipe.main([f"dataset={risk_dataset}", f"out={tmp_path / 'x'}", "next_actor=/nonexistent/bc.pt"])
+    assert "\n" not in str(err.value)
+    with pytest.raises(SystemExit, match="next_exploration"):
+        recipe.main([f"dataset={risk_dataset}", f"out={tmp_path / 'x'}", "next_exploration=mean"])
+    save_actor(make_actor(12, LOW, HIGH, hidden=(8,)), tmp_path / "small.pt")  # reads 12 floats, the data 40
+    with pytest.raises(SystemExit, match="reads 12-float observations"):
+        recipe.main([f"dataset={risk_dataset}", f"out={tmp_path / 'y'}", "steps=1",
+                     f"next_actor={tmp_path / 'small.pt'}"])  # fmt: skip
 
 
 def test_risk_critic_recipe_resumes_bit_identically(tmp_path, risk_dataset, monkeypatch):

@@ -10,7 +10,9 @@ D_col episode, see :mod:`fanav_trl.keys`), and the target is Recovery RL's
 (the max of the target critics: the pessimistic one), i.e. the ``gamma_risk``-discounted probability
 of a collision from (s, a) on.  ``a'`` is the data's next action (``("next", "action")``, see
 :func:`with_next_action`: the risk of acting like the data from s' on), or, when an ``actor_network``
-is given, an action sampled from that actor at s' (Recovery RL's choice: the risk of acting like it).
+is given, that actor's action at s': sampled (``actor_exploration="random"``, Recovery RL's choice) or its
+deterministic action (``"deterministic"``: the risk of (s, a) and then acting as a deterministic actor
+does, the question a shield around that actor asks).
 
 **Loss (the choice of range).**  Binary cross-entropy on logits against the soft target y (``y`` in
 [0, 1]): the output is a probability by construction, the loss is proper for probabilities, and its
@@ -23,11 +25,14 @@ underestimated there. So every update also draws ``num_sampled_actions`` actions
 the action box (default 1: an unbiased sample of the penalty) and adds ``conservative_weight`` x the
 mean BCE of their logits against 1 (``loss_conservative``). Its fixed point is a pseudo-count prior:
 with data density p(a|s) and the uniform density u(a), the fitted risk is
-``(p * y + w * u * 1) / (p + w * u)`` (w the weight) -- the data's risk where the data is dense,
-tending to 1 where there is no data.
+``(p * y + w * u * 1) / (p + w * u)`` (w the weight) for a critic that could tell every action apart.
+A network barely tells the actions of one state apart, though, and then each state's minimiser of
+``BCE(r, y) + w BCE(r, 1)`` is ``(y + w) / (1 + w)``: on D_exp rows, whose target bootstraps as
+``y = gamma_risk r``, that is a floor ``r = w / (1 + w - gamma_risk)`` (0.40 at the defaults w = 0.1,
+gamma_risk = 0.85: exactly the held-out D_exp risk of ``results/shield/risk_critic_rl_col50/log.csv``).
 It is a CQL-like penalty that only raises risk (bounded: a BCE, not an unbounded logit gap), so an
-action the data never took is never *preferred* for lack of evidence. ``conservative_weight=0`` turns it
-off.
+action the data never took is never *preferred* for lack of evidence, at the price of that floor (a
+shield's eps must lie above it). ``conservative_weight=0`` turns it off.
 
 :class:`RiskCritic` holds the trained nets for inference (``risk(obs, action) -> [M]``, max over the
 nets as in the target); :func:`save_risk_critic` / :func:`load_risk_critic` write and read it as plain
@@ -155,8 +160,10 @@ class RiskCriticLoss(LossModule):
             ``1 / (1 - gamma_risk)`` steps.
         conservative_weight: weight of the BCE-to-1 of sampled actions (0 turns it off).
         num_sampled_actions: uniform actions per state for that term.
-        actor_network: if given, ``a'`` is sampled from it at s' instead of read from
-            ``("next", "action")`` (the actor is only read: its parameters are not the loss').
+        actor_network: if given, ``a'`` is this actor's action at s' instead of ``("next", "action")``
+            (the actor is only read: its parameters are not the loss').
+        actor_exploration: ``"random"`` (a sample of the actor's distribution) or ``"deterministic"``
+            (its deterministic action), with ``actor_network``.
         reduction: ``"mean"`` or ``"sum"`` over rows.
 
     Output: ``loss_risk`` (BCE of every net on the target, summed over nets), ``loss_conservative``,
@@ -195,8 +202,11 @@ class RiskCriticLoss(LossModule):
 
     def __init__(self, risk_network: TensorDictModule, *, action_low: Sequence[float], action_high: Sequence[float],
                  num_risk_nets: int = 2, gamma_risk: float = 0.85, conservative_weight: float = 0.1,
-                 num_sampled_actions: int = 1, actor_network=None, reduction: str | None = None):
+                 num_sampled_actions: int = 1, actor_network=None, actor_exploration: str = "random",
+                 reduction: str | None = None):
         super().__init__()
+        if actor_exploration not in ("random", "deterministic"):
+            raise ValueError(f"actor_exploration must be 'random' or 'deterministic' (got {actor_exploration!r})")
         if not isinstance(num_risk_nets, int) or num_risk_nets < 1:
             raise ValueError(f"num_risk_nets must be an int >= 1 (got {num_risk_nets!r}); Recovery RL uses 2")
         if not 0.0 <= float(gamma_risk) < 1.0:
@@ -220,6 +230,7 @@ class RiskCriticLoss(LossModule):
         self.num_sampled_actions = int(num_sampled_actions)
         self.convert_to_functional(risk_network, "risk_network", self.num_risk_nets, create_target_params=True)
         self.__dict__["actor_network"] = actor_network  # read-only here: not trained, not in the loss' parameters
+        self.actor_exploration = actor_exploration
         self.fanav_config = dict(getattr(risk_network, "fanav_config", {}) or {})
         self._in_keys = None
 
@@ -252,7 +263,8 @@ class RiskCriticLoss(LossModule):
             return a
         obs_key = self.actor_network.in_keys[0]
         td = TensorDict({obs_key: tensordict.get(self.tensor_keys.next_observation)}, tensordict.batch_size)
-        with set_exploration_type(ExplorationType.RANDOM):
+        kind = ExplorationType.RANDOM if self.actor_exploration == "random" else ExplorationType.DETERMINISTIC
+        with set_exploration_type(kind):
             return self.actor_network(td).get(ACTION)
 
     def _reduce(self, x: Tensor) -> Tensor:
