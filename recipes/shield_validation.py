@@ -38,8 +38,13 @@ evaluation trials stay untouched.
 
 Output in ``out``: ``<label>.json`` / ``<label>_rates.csv`` per evaluation (the evaluator's per-episode
 outcomes, for paired differences), ``<label>_shield.json`` (intervention counts), ``rates.json``,
-``table.md``, ``ranking.json``, ``ranking.md``, ``selected.json``, ``config.json``.  Rerunning the same
-command skips the evaluations already on disk (kill-safe for background runs).
+``table.md``, ``ranking.json``, ``ranking.md``, ``ranking_states.json`` (per room the branch outcomes
+``crash`` [states x candidates] and every scorer's scores: what a later run pairs against),
+``selected.json``, ``config.json``.  Each scorer's row also gets its paired difference to chance (pair AUC
+- 0.5; top-1 safe - the state's share of safe candidates).  ``pair_with=<an earlier out folder>`` pairs
+this run's scorers with that run's (``ranking_states.json``) over the same states: their branch outcomes
+must be equal (the same actor, states, candidates and horizon), else the run is refused in one line.
+Rerunning the same command skips the evaluations already on disk (kill-safe for background runs).
 """
 
 from __future__ import annotations
@@ -97,15 +102,61 @@ class Config:
     near: float = 0.1  # an obstacle within near x 5 m: the states the ranking check uses (rank_from=near)
     rank_from: str = "near"  # "near" (near-obstacle states) | "pre_crash" (the steps before the actor's collisions)
     rank_window: int = 10  # rank_from=pre_crash: that many steps before each collision, its own included
+    pair_with: str = ""  # an earlier out folder (ranking_states.json): its scorers paired with this run's
     out: str = "results/shield/run"
     seed: int = 0
     threads: int = 1  # torch threads, and the ranking check's ray-casting threads
+
+
+def minus_chance(per_state: dict, pooled: dict, seed: int) -> dict:
+    """Per scorer: pair AUC - 0.5 and top-1 safe - the state's share of safe candidates (a random pick),
+    paired per mixed state, 95% bootstrap within rooms."""
+    rooms = list(per_state)
+    rand = {r: torch.where(per_state[r][next(iter(per_state[r]))]["mixed"], (~pooled[r][1]).double().mean(1),
+                           torch.nan) for r in rooms}  # fmt: skip
+    out = {}
+    for name in per_state[rooms[0]]:
+        auc = [per_state[r][name]["pair_auc"] for r in rooms]
+        top = [per_state[r][name]["top1_safe"] for r in rooms]
+        out[name] = {
+            "pair_auc": dict(zip(("mean", "lo", "hi", "states"), paired_ranking_difference(
+                auc, [torch.full_like(a, 0.5) for a in auc], seed=seed))),
+            "top1_safe": dict(zip(("mean", "lo", "hi", "states"), paired_ranking_difference(
+                top, [rand[r] for r in rooms], seed=seed))),
+        }
+    return out
+
+
+def paired_with(folder: Path, per_state: dict, pooled: dict, seed: int) -> dict:
+    """This run's scorers minus those of an earlier ranking check (``folder/ranking_states.json``) over the
+    same states: ``"<this> - <earlier>"`` -> pair AUC and top-1 safe, 95% bootstrap within rooms."""
+    other = json.loads((folder / "ranking_states.json").read_text())
+    rooms = [r for r in pooled if r in other]
+    for r in rooms:
+        if other[r]["crash"] != pooled[r][1].tolist():
+            raise SystemExit(f"shield_validation.py: {folder} ranked other states or outcomes in {r} (its branch "
+                             "outcomes differ); pair only runs of the same actor, states, candidates and horizon")
+    if not rooms:
+        raise SystemExit(f"shield_validation.py: {folder} shares no room with this run; pair runs of the same rooms")
+    theirs = {r: {n: state_ranking(torch.tensor(v), pooled[r][1]) for n, v in other[r]["scores"].items()}
+              for r in rooms}  # fmt: skip
+    out = {}
+    for mine in per_state[rooms[0]]:
+        for name in theirs[rooms[0]]:
+            out[f"{mine} - {folder.name}:{name}"] = {
+                m: dict(zip(("mean", "lo", "hi", "states"), paired_ranking_difference(
+                    [per_state[r][mine][m] for r in rooms], [theirs[r][name][m] for r in rooms], seed=seed)))
+                for m in ("pair_auc", "top1_safe")}
+    return out
 
 
 def parse(argv: list[str]) -> Config:
     cfg = parse_config(Config, argv)
     if not cfg.risk and not cfg.iql_run:
         raise SystemExit("shield_validation.py: give risk=<risk_critic.pt> and/or iql_run=<IQL run folder>")
+    if cfg.pair_with and not (Path(cfg.pair_with) / "ranking_states.json").is_file():
+        raise SystemExit(f"shield_validation.py: pair_with={cfg.pair_with} holds no ranking_states.json; give the "
+                         "out folder of an earlier ranking check")
     if cfg.rank_from not in ("near", "pre_crash") or cfg.rank_window < 1:
         raise SystemExit(f"shield_validation.py: rank_from=near or rank_from=pre_crash with rank_window >= 1 "
                          f"(got rank_from={cfg.rank_from!r}, rank_window={cfg.rank_window})")
@@ -246,6 +297,12 @@ def main(argv: list[str] | None = None) -> dict:
                 m: dict(zip(("mean", "lo", "hi", "states"), paired_ranking_difference(
                     [per_state[r]["risk"][m] for r in per_state], [per_state[r]["iql"][m] for r in per_state],
                     seed=cfg.seed))) for m in ("pair_auc", "top1_safe")}
+        ranking["minus_chance"] = minus_chance(per_state, pooled, cfg.seed)
+        if cfg.pair_with:
+            ranking["paired_with"] = paired_with(Path(cfg.pair_with), per_state, pooled, cfg.seed)
+        states_out = {r: {"crash": c.tolist(), "scores": {n: v.tolist() for n, v in sc.items()}}
+                      for r, (sc, c) in pooled.items()}  # fmt: skip
+        (out / "ranking_states.json").write_text(json.dumps(states_out) + "\n")
     if ranking:
         (out / "ranking.json").write_text(json.dumps(ranking, indent=1) + "\n")
         where = ("near obstacles" if cfg.rank_from == "near"
@@ -254,7 +311,7 @@ def main(argv: list[str] | None = None) -> dict:
               f"{cfg.rank_horizon} steps)**", "", "| room | scorer | states | mixed | pair_auc | top1_safe | "
               "random_safe | actor_safe |", "|---|---|---|---|---|---|---|---|"]
         for room, per in ranking.items():
-            if room == "risk_minus_iql":
+            if room in ("risk_minus_iql", "minus_chance", "paired_with"):
                 continue
             for name, m in per.items():
                 if isinstance(m, dict):
@@ -265,6 +322,16 @@ def main(argv: list[str] | None = None) -> dict:
                    "states within each room):", ""]
             for m, d in ranking["risk_minus_iql"].items():
                 md.append(f"* {m}: {d['mean']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}] ({d['states']} states)")
+        for key, title in (("minus_chance", "each scorer - chance (pair AUC - 0.5; top-1 safe - the state's share "
+                                            "of safe candidates), paired per state, 95% bootstrap within rooms:"),
+                           ("paired_with", f"this run's scorers - {cfg.pair_with}'s, paired over the same states, "
+                                           "95% bootstrap within rooms:")):  # fmt: skip
+            if key in ranking:
+                md += ["", title, ""]
+                for name, per in ranking[key].items():
+                    for m, d in per.items():
+                        md.append(f"* {name} {m}: {d['mean']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}] ({d['states']} "
+                                  "states)")
         (out / "ranking.md").write_text("\n".join(md) + "\n")
         print("\n".join(md))
     return {"rates": rows, "ranking": ranking, "selected": selected}

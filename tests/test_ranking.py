@@ -166,6 +166,33 @@ def test_shield_validation_compares_the_risk_critic_with_iql(tmp_path):
     assert json.loads((tmp_path / "out" / "ranking.json").read_text())["risk_minus_iql"]["top1_safe"]["states"] \
         == diff["top1_safe"]["states"]
     assert "risk critic - IQL" in (tmp_path / "out" / "ranking.md").read_text()
+    # each scorer against chance: pair AUC - 0.5 over the same mixed states
+    chance = res["ranking"]["minus_chance"]
+    assert set(chance) == {"risk", "iql"} and chance["risk"]["pair_auc"]["states"] == room["risk"]["mixed_states"]
+    if room["risk"]["mixed_states"]:
+        assert chance["risk"]["pair_auc"]["mean"] == pytest.approx(room["risk"]["pair_auc"] - 0.5)
+        gain = room["risk"]["top1_safe"] - room["risk"]["random_safe"]
+        assert chance["risk"]["top1_safe"]["mean"] == pytest.approx(gain)
+    # a second run paired with the first (ranking_states.json): the same scorers differ by exactly 0
+    stored = json.loads((tmp_path / "out" / "ranking_states.json").read_text())
+    assert len(stored["SEnv3"]["crash"]) == 6 and set(stored["SEnv3"]["scores"]) == {"risk", "iql"}
+    again = sv.main([f"actor={tmp_path / 'actor.pt'}", f"risk={tmp_path / 'risk.pt'}", "rooms=SEnv3", "tasks=2",
+                     "max_steps=20", "eps=[]", "iql_eps=[]", "rank_states=6", "rank_horizon=3", "near=1.0",
+                     f"pair_with={tmp_path / 'out'}", f"out={tmp_path / 'again'}"])  # fmt: skip
+    same = again["ranking"]["paired_with"]["risk - out:risk"]["pair_auc"]
+    assert same["states"] == room["risk"]["mixed_states"]
+    if same["states"]:
+        assert (same["mean"], same["lo"], same["hi"]) == (0.0, 0.0, 0.0)
+    stored["SEnv3"]["crash"][0] = [not c for c in stored["SEnv3"]["crash"][0]]  # other outcomes: refused
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "ranking_states.json").write_text(json.dumps(stored))
+    with pytest.raises(SystemExit, match="ranked other states or outcomes in SEnv3"):
+        sv.main([f"actor={tmp_path / 'actor.pt'}", f"risk={tmp_path / 'risk.pt'}", "rooms=SEnv3", "tasks=2",
+                 "max_steps=20", "eps=[]", "iql_eps=[]", "rank_states=6", "rank_horizon=3", "near=1.0",
+                 f"pair_with={tmp_path / 'other'}", f"out={tmp_path / 'bad'}"])  # fmt: skip
+    with pytest.raises(SystemExit, match="holds no ranking_states.json"):
+        sv.main([f"actor={tmp_path / 'actor.pt'}", f"risk={tmp_path / 'risk.pt'}", f"pair_with={tmp_path}",
+                 f"out={tmp_path / 'bad2'}"])  # fmt: skip
 
 
 def test_shield_validation_ranks_the_states_before_the_actors_collisions(tmp_path):
