@@ -200,7 +200,7 @@ def main(argv: list[str] | None = None) -> dict:
     next_actor = None
     if cfg.next_actor:
         next_actor = load_actor(cfg.next_actor)
-        width = next(p for n, p in next_actor.named_parameters() if n.endswith("weight")).shape[-1]
+        width = int(next_actor.fanav_config["obs_dim"])  # what make_actor built it for
         if width != obs_dim:
             raise SystemExit(f"risk_critic.py: next_actor={cfg.next_actor} reads {width}-float observations, "
                              f"{cfg.dataset} holds {obs_dim}; give an actor trained on this observation")
