@@ -108,6 +108,11 @@ class Config:
     threads: int = 1  # torch threads, and the ranking check's ray-casting threads
 
 
+def interval(a, b, seed: int) -> dict:
+    """``{mean, lo, hi, states}`` of per-state A - B (:func:`paired_ranking_difference`, rooms as groups)."""
+    return dict(zip(("mean", "lo", "hi", "states"), paired_ranking_difference(a, b, seed=seed)))
+
+
 def minus_chance(per_state: dict, pooled: dict, seed: int) -> dict:
     """Per scorer: pair AUC - 0.5 and top-1 safe - the state's share of safe candidates (a random pick),
     paired per mixed state, 95% bootstrap within rooms."""
@@ -118,12 +123,8 @@ def minus_chance(per_state: dict, pooled: dict, seed: int) -> dict:
     for name in per_state[rooms[0]]:
         auc = [per_state[r][name]["pair_auc"] for r in rooms]
         top = [per_state[r][name]["top1_safe"] for r in rooms]
-        out[name] = {
-            "pair_auc": dict(zip(("mean", "lo", "hi", "states"), paired_ranking_difference(
-                auc, [torch.full_like(a, 0.5) for a in auc], seed=seed))),
-            "top1_safe": dict(zip(("mean", "lo", "hi", "states"), paired_ranking_difference(
-                top, [rand[r] for r in rooms], seed=seed))),
-        }
+        out[name] = {"pair_auc": interval(auc, [torch.full_like(a, 0.5) for a in auc], seed),
+                     "top1_safe": interval(top, [rand[r] for r in rooms], seed)}
     return out
 
 
@@ -144,8 +145,7 @@ def paired_with(folder: Path, per_state: dict, pooled: dict, seed: int) -> dict:
     for mine in per_state[rooms[0]]:
         for name in theirs[rooms[0]]:
             out[f"{mine} - {folder.name}:{name}"] = {
-                m: dict(zip(("mean", "lo", "hi", "states"), paired_ranking_difference(
-                    [per_state[r][mine][m] for r in rooms], [theirs[r][name][m] for r in rooms], seed=seed)))
+                m: interval([per_state[r][mine][m] for r in rooms], [theirs[r][name][m] for r in rooms], seed)
                 for m in ("pair_auc", "top1_safe")}
     return out
 
@@ -294,9 +294,8 @@ def main(argv: list[str] | None = None) -> dict:
                                                     torch.cat([pooled[r][1] for r in pooled])) for name in scorers}
         if {"risk", "iql"} <= set(scorers):  # the issue's question: does the risk critic rank better than IQL's Q?
             ranking["risk_minus_iql"] = {
-                m: dict(zip(("mean", "lo", "hi", "states"), paired_ranking_difference(
-                    [per_state[r]["risk"][m] for r in per_state], [per_state[r]["iql"][m] for r in per_state],
-                    seed=cfg.seed))) for m in ("pair_auc", "top1_safe")}
+                m: interval([per_state[r]["risk"][m] for r in per_state], [per_state[r]["iql"][m] for r in per_state],
+                            cfg.seed) for m in ("pair_auc", "top1_safe")}
         ranking["minus_chance"] = minus_chance(per_state, pooled, cfg.seed)
         if cfg.pair_with:
             ranking["paired_with"] = paired_with(Path(cfg.pair_with), per_state, pooled, cfg.seed)
