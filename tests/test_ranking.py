@@ -169,10 +169,7 @@ def test_shield_validation_compares_the_risk_critic_with_iql(tmp_path):
     # each scorer against chance: pair AUC - 0.5 over the same mixed states
     chance = res["ranking"]["minus_chance"]
     assert set(chance) == {"risk", "iql"} and chance["risk"]["pair_auc"]["states"] == room["risk"]["mixed_states"]
-    if room["risk"]["mixed_states"]:
-        assert chance["risk"]["pair_auc"]["mean"] == pytest.approx(room["risk"]["pair_auc"] - 0.5)
-        gain = room["risk"]["top1_safe"] - room["risk"]["random_safe"]
-        assert chance["risk"]["top1_safe"]["mean"] == pytest.approx(gain)
+    # (the numbers of minus_chance / paired_with: test_chance_and_pairing_on_constructed_rankings)
     # a second run paired with the first (ranking_states.json): the same scorers differ by exactly 0
     stored = json.loads((tmp_path / "out" / "ranking_states.json").read_text())
     assert len(stored["SEnv3"]["crash"]) == 6 and set(stored["SEnv3"]["scores"]) == {"risk", "iql"}
@@ -181,8 +178,6 @@ def test_shield_validation_compares_the_risk_critic_with_iql(tmp_path):
                      f"pair_with={tmp_path / 'out'}", f"out={tmp_path / 'again'}"])  # fmt: skip
     same = again["ranking"]["paired_with"]["risk - out:risk"]["pair_auc"]
     assert same["states"] == room["risk"]["mixed_states"]
-    if same["states"]:
-        assert (same["mean"], same["lo"], same["hi"]) == (0.0, 0.0, 0.0)
     stored["SEnv3"]["crash"][0] = [not c for c in stored["SEnv3"]["crash"][0]]  # other outcomes: refused
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "ranking_states.json").write_text(json.dumps(stored))
@@ -223,3 +218,25 @@ def test_shield_validation_ranks_the_states_before_the_actors_collisions(tmp_pat
     assert "before the actor's collisions" in (tmp_path / "out" / "ranking.md").read_text()
     with pytest.raises(SystemExit, match="rank_from=near or rank_from=pre_crash"):
         sv.main([*argv[:-1], "rank_from=crash", f"out={tmp_path / 'bad'}"])
+
+
+def test_chance_and_pairing_on_constructed_rankings(tmp_path):
+    """minus_chance and paired_with on 2 states x 3 candidates with known outcomes and scores."""
+    from conftest import load_script
+
+    sv = load_script("recipes/shield_validation.py", "shield_validation")
+    crash = torch.tensor([[True, False, False], [True, True, False]])
+    right = torch.tensor([[0.9, 0.1, 0.2], [0.8, 0.7, 0.1]])  # every crashing candidate scored riskier
+    pooled = {"SEnv1": ({"risk": right}, crash)}
+    per_state = {"SEnv1": {"risk": state_ranking(right, crash)}}
+    chance = sv.minus_chance(per_state, pooled, seed=0)["risk"]
+    assert chance["pair_auc"]["mean"] == pytest.approx(0.5) and chance["pair_auc"]["states"] == 2  # AUC 1 - 0.5
+    # top-1 safe 1 in both states against a random pick's 2/3 and 1/3
+    assert chance["top1_safe"]["mean"] == pytest.approx(0.5)
+    # an earlier run that scored every pair the wrong way round: this run's AUC is higher by exactly 1
+    (tmp_path / "earlier").mkdir()
+    (tmp_path / "earlier" / "ranking_states.json").write_text(json.dumps(
+        {"SEnv1": {"crash": crash.tolist(), "scores": {"risk": (1 - right).tolist()}}}))
+    d = sv.paired_with(tmp_path / "earlier", per_state, pooled, seed=0)["risk - earlier:risk"]
+    assert (d["pair_auc"]["mean"], d["pair_auc"]["lo"], d["pair_auc"]["hi"]) == (1.0, 1.0, 1.0)
+    assert d["top1_safe"]["mean"] == 1.0  # its lowest-score candidate crashed in both states
