@@ -198,6 +198,8 @@ def fingerprint(cfg: dict, dataset: str) -> dict:
 
 def data_path(cfg: dict) -> str:
     """``dataset``, or the folder a collection with the ``collect`` settings goes to."""
+    if cfg["dataset"]:  # the collect section is not read (a written config.yaml holds a note there)
+        return cfg["dataset"]
     collect = {k: v for k, v in cfg["collect"].items() if k != "calibration" or v}  # unset: the older folder names
     tag = settings_tag(collect, cfg["robot"])
     return cfg["dataset"] or cfg["data_dir"] or f"data/compare_{Path(cfg['name']).name}_{tag}"

@@ -90,6 +90,9 @@ def _write_settings(folder: Path, cfg: dict, argv: list[str], prefix: str = "") 
     """The resolved settings and the command beside the outputs they produced, written with those outputs
     (a sitting that stops early leaves the last finished sitting's pair in place); ``prefix`` keeps a
     sweep's ``sweep_config.yaml`` / ``sweep_command.txt`` apart from the comparison's files."""
+    if cfg.get("dataset"):  # the collect section was not used: the dataset's own metadata says how it was collected
+        cfg = {**cfg, "collect": f"not used: dataset={cfg['dataset']} was given (its metadata.json records how it "
+                                 "was collected)"}
     (folder / f"{prefix}config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     cmd = "python recipes/compare.py " + " ".join(shlex.quote(a) for a in argv)
     (folder / f"{prefix}command.txt").write_text(cmd.strip() + "\n")

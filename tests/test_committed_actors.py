@@ -10,6 +10,7 @@ keeps datasets, checkpoints and scratch out.
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
@@ -23,6 +24,8 @@ from conftest import write_micro_dataset
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from fanav_trl.learn.models import load_actor
+from fanav_trl.learn.risk import RISK_FORMAT, load_risk_critic
+from fanav_trl.shield import OffsetCandidates, SafetyShield
 from fanav_trl.sim.env import NavEnv
 from fanav_trl.sim.scenario import load_robot
 
@@ -76,6 +79,43 @@ def test_generated_and_committed_actors_load_and_step(generated):
         check_actor(path)
 
 
+def test_committed_actors_readme_example_runs(monkeypatch, capsys):
+    """The loader example of every committed actors/README.md runs as printed, from the repository root."""
+    readmes = sorted(ROOT.glob("results/**/actors/README.md"))
+    assert ROOT / "results" / "full" / "actors" / "README.md" in readmes
+    monkeypatch.chdir(ROOT)
+    for readme in readmes:
+        (code,) = re.findall(r"```python\n(.*?)```", readme.read_text(), flags=re.S)
+        exec(compile(code, str(readme), "exec"), {})
+        assert "tensor" in capsys.readouterr().out, readme
+
+
+def test_committed_risk_critics_shield_a_committed_actor():
+    """Each committed risk critic loads (weights only) and shields BC seed 0 for one batched NavEnv step at
+    the eps its validation chose: the actions stay within the robot's bounds, the risk is a probability."""
+    critics = sorted(ROOT.glob("results/shield/*/risk_critic.pt"))
+    assert ROOT / "results" / "shield" / "risk_critic_rl_bc_next" / "risk_critic.pt" in critics
+    actor = load_actor(ROOT / "results" / "full" / "actors" / "bc_seed0.pt").eval()
+    lo, hi = actor.fanav_config["action_low"], actor.fanav_config["action_high"]
+    eps = float(json.loads((ROOT / "results" / "shield" / "bc_next_validation" / "selected.json").read_text())
+                ["risk"]["label"].removeprefix("risk_eps"))
+    assert 0 < eps < 1
+    for path in critics:
+        assert path.stat().st_size <= MAX_BYTES, path
+        critic = load_risk_critic(path)
+        assert critic.obs_dim == actor.fanav_config["obs_dim"], path
+        shield = SafetyShield(actor, critic, eps, OffsetCandidates(lo, hi))
+        env = NavEnv("SEnv1", robot="turtlebot", num_envs=4, seed=0)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = env.reset()
+            risk = critic(td["observation"], actor(td.clone())["action"])
+            td = env.step(shield(td))
+        assert ((risk >= 0) & (risk <= 1)).all(), path
+        a = td["action"]
+        assert a.shape == (4, 2) and (a[:, 0] >= lo[0]).all() and (a[:, 0] <= hi[0]).all(), path
+        assert (a[:, 1].abs() <= hi[1]).all() and td["shield_intervened"].shape == (4, 1), path
+
+
 def test_actors_readme_example_runs(generated, capsys):
     text = (generated / "actors" / "README.md").read_text()
     assert "| `iql_ca_seed0.pt` | IQL-CA | 0 | 20 |" in text  # demo: final actors, step 20
@@ -99,7 +139,8 @@ def test_only_small_actors_and_figures_are_committed_binaries():
     for p in binaries:
         if p.suffix == ".pt":
             assert p.stat().st_size <= MAX_BYTES, f"{p}: {p.stat().st_size} bytes > 1 MB"
-            assert torch.load(p, map_location="cpu", weights_only=True)["format"].startswith("fanav_trl.actor"), p
+            fmt = torch.load(p, map_location="cpu", weights_only=True)["format"]
+            assert fmt.startswith("fanav_trl.actor") or fmt == RISK_FORMAT, p
 
 
 def test_gitignore_lets_actors_in_and_keeps_data_and_checkpoints_out(tmp_path):
@@ -110,7 +151,10 @@ def test_gitignore_lets_actors_in_and_keeps_data_and_checkpoints_out(tmp_path):
              "results/demo/actors/bc_seed0.pt": True,  # make demo's folder stays out
              "results/full/checkpoints/ckpt_00300000.pt": True, "results/full/actor.pt": True,
              "results/full/scratch/x.json": True, "runs/compare_full_1/bc/seed_0/actor.pt": True,
-             "data/SEnv1_200k/exp.memmap": True, "results/full/rows.memmap": True}
+             "data/SEnv1_200k/exp.memmap": True, "results/full/rows.memmap": True,
+             "results/shield/risk_critic_rl_bc_next/risk_critic.pt": False,
+             "results/shield/risk_critic_rl_bc_next/checkpoint.pt": True,
+             "results/shield/risk_critic_rl_bc_next/risk_critic_10000.pt": True}
     for path, ignored in paths.items():
         rc = subprocess.run(["git", "check-ignore", "-q", "--no-index", path], cwd=tmp_path).returncode
         assert rc == (0 if ignored else 1), f"{path}: expected {'ignored' if ignored else 'committable'}"

@@ -124,6 +124,7 @@ def test_compare_micro_budget_writes_table_iii_shaped_files(tmp_path, dataset, e
     assert len(val_tasks) == 2 and len(trial_tasks) == 2 and not val_tasks & trial_tasks
     cfg = yaml.safe_load((out / "config.yaml").read_text())
     assert cfg["train"]["steps"] == 20 and cfg["eval"]["tasks"] == 2
+    assert cfg["collect"].startswith(f"not used: dataset={dataset} was given")  # not settings that were never applied
     assert (out / "command.txt").read_text().startswith("python recipes/compare.py name=")
 
     # rerun: training resumes as finished, no actor file is rewritten, every evaluation comes from the cache
