@@ -1,8 +1,12 @@
-"""The training profile benchmark runs and accounts for its step (numbers, not speed, are checked)."""
+"""The benchmarks run and account for what they time (numbers, not speed, are checked)."""
 
 import re
+from pathlib import Path
 
+import pytest
 from conftest import load_script
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _load(name):
@@ -21,3 +25,35 @@ def test_train_profile_categories_add_up_to_the_profiled_step(capsys):
     assert float(cats["matmul"]) > 0 and float(cats["adam"]) > 0
     # the matmul FLOPs of one protocol step (15 IQL + 5 BC runs at obs 40, 256x256, batch 256)
     assert "10.81 GFLOP per step" in out
+
+
+def test_shield_overhead_times_the_actor_and_both_shields(capsys):
+    bench = _load("shield_overhead")
+    out = bench.main(["batch=3", "iters=4", "warmup=1", "hidden=16",
+                      f"risk={ROOT / 'results/shield/risk_critic_rl_bc_next/risk_critic.pt'}"])
+    assert set(out["median_ms"]) == {"actor", "shield risk", "shield iql"}
+    assert all(v > 0 for v in out["median_ms"].values())
+    assert set(out["ratio"]) == {"shield risk", "shield iql"}
+    text = capsys.readouterr().out
+    assert "batch 3, 4 steps, 1 thread(s), K = 15 offsets" in text and "obs 40" in text
+
+
+def test_shield_overhead_refuses_an_empty_batch():
+    bench = _load("shield_overhead")
+    with pytest.raises(SystemExit, match=r"^batch and iters must be >= 1$"):
+        bench.parse(["batch=0"])
+
+
+def test_eval_throughput_counts_the_episodes_and_steps_it_ran(capsys):
+    _load("eval_throughput").main(["rooms=SEnv1", "trials=1", "tasks=2"])
+    row = re.search(r"^SEnv1\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+(\d+)\s+(\d+)", capsys.readouterr().out, re.M)
+    episodes, steps = int(row.group(1)), int(row.group(4))
+    assert episodes == 2 and 2 <= steps <= 2 * 200  # each episode 1..200 steps (the TurtleBot's limit)
+
+
+def test_denormal_adam_prints_one_row_per_share(capsys):
+    _load("denormal_adam").main(["params=4096", "shares=0,0.5", "threads=1", "steps=1"])
+    out = capsys.readouterr().out
+    rows = re.findall(r"^\s+(0\.000|0\.500)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)$", out, re.M)
+    assert [r[0] for r in rows] == ["0.000", "0.500"]
+    assert all(float(x) > 0 for r in rows for x in r[1:])
