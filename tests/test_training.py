@@ -216,11 +216,7 @@ def test_bad_data_one_line_errors(tmp_path, data):
         train(cfg)
 
 
-def test_dataset_folder_and_recipe_end_to_end(tmp_path):
-    """Write a dataset folder with DatasetWriter, then train from its path through recipes/train.py."""
-    import sys
-    from pathlib import Path
-
+def _write_dataset_folder(tmp_path):
     from fanav_trl.learn.data import DatasetWriter, Episode
 
     ds = tmp_path / "ds"
@@ -232,9 +228,22 @@ def test_dataset_folder_and_recipe_end_to_end(tmp_path):
                 ep.set("regime", torch.zeros(8, 1, dtype=torch.int64))
                 w.add(Episode(outcome=outcome, data=ep, regime=0, source=e))
         w.commit()
+    return ds
+
+
+def _train_recipe():
+    import sys
+    from pathlib import Path
+
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
     import train as recipe
 
+    return recipe
+
+
+def test_dataset_folder_and_recipe_end_to_end(tmp_path):
+    """Write a dataset folder with DatasetWriter, then train from its path through recipes/train.py."""
+    ds, recipe = _write_dataset_folder(tmp_path), _train_recipe()
     argv = [f"dataset={ds}", f"run_dir={tmp_path / 'runs'}", "steps=20", "hidden=32,32", "batch_size=32",
             "steps_per_epoch=10", "log_every=10", "progress=false", "seeds=0,1"]  # fmt: skip
     results = recipe.main(argv)
@@ -246,6 +255,22 @@ def test_dataset_folder_and_recipe_end_to_end(tmp_path):
     assert not all(torch.equal(sd0[k], sd1[k]) for k in sd0)  # seeds differ
     with pytest.raises(SystemExit, match="unknown setting"):
         recipe.parse_cli(["lr_actor=1e-3"])
+
+
+@pytest.mark.parametrize("method", ["fisor", "dwbc"])
+def test_the_peer_methods_train_through_the_recipe(tmp_path, method):
+    """``recipes/train.py method=fisor|dwbc`` trains, records the method and writes a weights-only actor."""
+    from fanav_trl.learn.models import load_actor
+
+    ds, recipe = _write_dataset_folder(tmp_path), _train_recipe()
+    argv = [f"dataset={ds}", f"run_dir={tmp_path / 'runs'}", f"method={method}", "steps=20", "hidden=32,32",
+            "batch_size=32", "steps_per_epoch=10", "log_every=10", "progress=false"]  # fmt: skip
+    (result,) = recipe.main(argv)
+    assert result.step == 20
+    cfg = json.loads((result.run_dir / "config.json").read_text())
+    assert cfg["method"] == method and cfg["steps"] == 20
+    actor = load_actor(result.actor_path)
+    assert actor.fanav_config["obs_dim"] == 8  # synthetic_rows: 8-float observations
 
 
 def test_learn_wing_does_not_import_the_simulator():
