@@ -15,7 +15,8 @@ Every setting is a field of :class:`Config` (``key=value``, :func:`fanav_trl.con
   (``<method>_seed<s>.json``, the same trials and tasks).  Nothing is evaluated here.
 * Rates with 95% bootstrap intervals (seeds, then the tasks of every trial; ``Overall`` the mean over
   rooms) and paired per-task differences of every row against BC and against IQL-CA
-  (:func:`fanav_trl.report.paired_rows`; seed i with seed i), as the comparison's own tables; the
+  (:func:`fanav_trl.report.paired_rows`; seed i with seed i; ``baselines=`` names others, e.g. a shielded
+  label to pair two shields), as the comparison's own tables; the
   shield's intervention rate per room (% of robot-steps whose action it replaced, mean over seeds).
 
 Output in ``out``: ``table_ci.md`` / ``.csv``, ``paired.md`` / ``.csv``, ``tradeoff.png``,
@@ -46,6 +47,7 @@ class Config:
     shielded: str = ""  # "<label>=<shield_trials out folder>,..." ("" = the methods only)
     out: str = "results/full/tradeoff"
     n_boot: int = 4000
+    baselines: str = "bc,iql_ca"  # each row is paired against these: method keys or shielded labels, in order
 
 
 def load_methods(results: Path) -> dict[str, list[EvalResult]]:
@@ -79,6 +81,22 @@ def load_shielded(spec: str) -> tuple[dict[str, list[EvalResult]], dict[str, dic
     return evals, rates
 
 
+def baseline_keys(spec: str, evals: dict) -> list:
+    """The ``evals`` keys that ``baselines`` names (a method key such as ``bc``, or a shielded row's label); a
+    method that is not published is skipped (as :func:`fanav_trl.report.paired_rows` does), any other name refused."""
+    keys = []
+    for name in (x.strip() for x in spec.split(",") if x.strip()):
+        if name in METHODS:
+            keys.append(name)
+            continue
+        label = next((k for k in evals if isinstance(k, Label) and k == name), None)
+        if label is None:
+            raise SystemExit(f"tradeoff.py: baselines entry {name!r} is neither a method key ({', '.join(METHODS)}) "
+                             f"nor a shielded label ({', '.join(k for k in evals if isinstance(k, Label)) or 'none'})")
+        keys.append(label)
+    return keys
+
+
 def main(argv: list[str] | None = None) -> dict:
     cfg = parse_config(Config, sys.argv[1:] if argv is None else argv)
     out = Path(cfg.out)
@@ -100,7 +118,7 @@ def main(argv: list[str] | None = None) -> dict:
     save_tradeoff_figure(out / "tradeoff.png", {m: {f"{r} {mt}": per[r][mt] for r in per for mt in ("SR", "CR")}
                                                 for m, per in ci.items()}, [*rooms, "Overall"],
                          title=f"SR against CR, 95% bootstrap; {shape}")
-    rows = paired_rows(evals, rooms, cfg.n_boot, baselines=("bc", "iql_ca"))
+    rows = paired_rows(evals, rooms, cfg.n_boot, baselines=baseline_keys(cfg.baselines, evals))
     write_paired(out, rows, rooms, f"Paired per task, seed i with seed i; rows from {cfg.results}/episodes.json and "
                                    f"the shielded folders; {shape}.")
     lines = ["**The shield's intervention rate (% of robot-steps whose action it replaced, mean over seeds)**", "",

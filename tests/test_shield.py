@@ -378,6 +378,14 @@ def test_tradeoff_recipe_pairs_shielded_rows_with_the_methods(tmp_path):
     assert res["interventions"] == {"BC + shield": {"SEnv1": 2.0, "SEnv3": 2.0}}
     for f in ("table_ci.md", "paired.md", "tradeoff.png", "interventions.md", "config.json"):
         assert (out / f).is_file(), f
+    # a shielded row as a baseline: every row minus "BC + shield"; BC's own episodes give exactly 0 against BC
+    res = tr.main([f"results={tmp_path / 'res'}", f"shielded=BC + shield={shield}", f"out={out}", "n_boot=200",
+                   "baselines=BC + shield"])
+    assert {(r["method"], r["baseline"]) for r in res["paired"]} == {("BC", "BC + shield"), ("IQL-CA", "BC + shield")}
+    assert all((r["diff"], r["lo"], r["hi"]) == (0.0, 0.0, 0.0) for r in res["paired"] if r["method"] == "BC")
+    with pytest.raises(SystemExit, match="baselines entry 'IQL-CA \\+ shield' is neither a method key"):
+        tr.main([f"results={tmp_path / 'res'}", f"shielded=BC + shield={shield}", f"out={out}",
+                 "baselines=bc,IQL-CA + shield"])
     with pytest.raises(SystemExit, match="are method names"):
         tr.main([f"results={tmp_path / 'res'}", f"shielded=BC={shield}", f"out={out}"])
     with pytest.raises(SystemExit, match="must be <label>=<a shield_trials folder"):
