@@ -63,3 +63,17 @@ def test_committed_tables_are_rebuilt_from_the_committed_episodes(folder, tmp_pa
             assert {k[1] for k in new.keys() - old.keys()} <= {"IQL-CA"}  # the baseline added since
         else:
             assert rebuilt == committed, f"{folder.name}/{name}"
+
+
+def test_committed_tradeoff_tables_are_rebuilt_from_the_committed_episodes(tmp_path, monkeypatch):
+    """results/full/tradeoff/ is what its recorded command gives from the committed episodes.json and the
+    shield trials' committed per-seed results (nothing is evaluated): every table byte for byte."""
+    folder = ROOT / "results" / "full" / "tradeoff"
+    cfg = json.loads((folder / "config.json").read_text())
+    tradeoff = load_script("recipes/tradeoff.py", "tradeoff_for_committed_results")
+    monkeypatch.chdir(ROOT)  # the recorded paths are relative to the repository root
+    argv = [f"{k}={cfg[k]}" for k in ("results", "shielded", "n_boot", "baselines") if k in cfg]
+    out = tradeoff.main([*argv, f"out={tmp_path}"])
+    assert list(out["ci"]) == cfg["rows"]
+    for name in ("table_ci.csv", "table_ci.md", "paired.csv", "paired.md", "interventions.md"):
+        assert (tmp_path / name).read_text() == (folder / name).read_text(), name
