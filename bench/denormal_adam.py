@@ -93,6 +93,7 @@ def main(argv=None):
     shares = [float(x) for x in o["shares"]]
     print(f"fused Adam over {o['params']:,} float32 parameters, {o['threads']} threads, best of 3 x {o['steps']} steps")
     print(f"{'denormal share':>14} {'FTZ off ms':>11} {'FTZ on ms':>10} {'flushed ms':>11} {'off / flushed':>14}")
+    rows = {}
     for s in shares:
         ms = []
         for ftz, flushed in ((False, False), (True, False), (False, True)):
@@ -100,6 +101,8 @@ def main(argv=None):
             out = subprocess.run([sys.executable, __file__, "--row", arg], capture_output=True, text=True, check=True)
             ms.append(json.loads(out.stdout.strip().splitlines()[-1]))
         print(f"{s:>14.3f} {ms[0]:>11.2f} {ms[1]:>10.2f} {ms[2]:>11.2f} {ms[0] / ms[2]:>14.2f}")
+        rows[s] = {"ftz_off_ms": ms[0], "ftz_on_ms": ms[1], "flushed_ms": ms[2]}
+    return rows
 
 
 if __name__ == "__main__":

@@ -76,16 +76,19 @@ def main(argv=None):
           f"load average {load:.1f} on {os.cpu_count()} cores")
     print(f"{'room':<8} {'episodes':>8} {'wall s':>7} {'episodes/s':>10} {'robot-steps':>11} {'robot-steps/s':>13} "
           f"{'rays-only s':>11} {'wall/rays':>9}")
+    rows = {}
     for room in o["rooms"]:
         ev = Evaluator(scenarios=[room], trials=o["trials"], tasks=o["tasks"], keep_trajectories=True)
         t0 = time.perf_counter()
         res = ev(policy)
         wall = time.perf_counter() - t0
-        n_ep = o["trials"] * o["tasks"]
+        n_ep = int(res.episodes[room]["success"].numel())
         steps = int(res.episodes[room]["steps"].sum())
         ray_s = rays_only(room, res.trajectories[room])
         print(f"{room:<8} {n_ep:>8} {wall:>7.1f} {n_ep / wall:>10.2f} {steps:>11} {steps / wall:>13.0f} "
               f"{ray_s:>11.1f} {wall / ray_s:>9.2f}")
+        rows[room] = {"episodes": n_ep, "robot_steps": steps, "wall_s": wall, "rays_s": ray_s}
+    return rows
 
 
 if __name__ == "__main__":

@@ -70,6 +70,7 @@ def main(argv=None) -> dict:
     d = int(actor.fanav_config["obs_dim"])
     h = (o["hidden"], o["hidden"])
     risk = load_risk_critic(o["risk"]) if o["risk"] else RiskCritic([make_risk_network(d, 2, h) for _ in range(2)], d)
+    risk_size = "x".join(str(h) for h in risk.nets[0].fanav_config["hidden"])
     iql = IQLScore([make_qvalue(d, 2, h), make_qvalue(d, 2, h)], make_value(d, h), d).eval()
     policies = {"actor": actor, "shield risk": SafetyShield(actor, risk, o["eps"]),
                 "shield iql": SafetyShield(actor, iql, 0.0)}
@@ -86,7 +87,7 @@ def main(argv=None) -> dict:
                     times[name].append(dt / 1e6)
     med = {name: float(np.median(t)) for name, t in times.items()}
     print(f"shield overhead: batch {o['batch']}, {o['iters']} steps, {o['threads']} thread(s), K = 15 offsets, "
-          f"critic {o['hidden']}x{o['hidden']}, obs {d}")
+          f"risk critic {risk_size}, IQL critics {o['hidden']}x{o['hidden']}, obs {d}")
     for name, t in times.items():
         ratio = "" if name == "actor" else f"  x{med[name] / med['actor']:.2f} the actor"
         print(f"{name:12s} median {med[name]:8.3f} ms  p90 {float(np.percentile(t, 90)):8.3f} ms{ratio}")

@@ -186,6 +186,8 @@ def deterministic(actor, obs: torch.Tensor) -> torch.Tensor:
 
 
 def select(rows: dict, labels: list[str], base: str) -> dict:
+    if not labels:
+        return {"label": None, "why": "no eps given (eps=[]): nothing to select"}
     ok = [lab for lab in labels if rows[lab]["Overall"]["SR"] >= rows[base]["Overall"]["SR"]]
     if not ok:
         return {"label": None, "why": "no eps keeps the actor's Overall SR"}

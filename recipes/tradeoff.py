@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(cfg.out)
     evals = load_methods(Path(cfg.results))
     shielded, interventions = load_shielded(cfg.shielded)
-    clash = sorted(set(shielded) & {METHODS[m].display for m in evals})
+    clash = sorted(set(shielded) & ({METHODS[m].display for m in evals} | set(METHODS)))  # "BC" or "dwbc"
     if clash:
         raise SystemExit(f"tradeoff.py: shielded labels {clash} are method names; label them e.g. 'BC + shield'")
     evals.update(shielded)

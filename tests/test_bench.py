@@ -34,8 +34,8 @@ def test_shield_overhead_times_the_actor_and_both_shields(capsys):
     assert set(out["median_ms"]) == {"actor", "shield risk", "shield iql"}
     assert all(v > 0 for v in out["median_ms"].values())
     assert set(out["ratio"]) == {"shield risk", "shield iql"}
-    text = capsys.readouterr().out
-    assert "batch 3, 4 steps, 1 thread(s), K = 15 offsets" in text and "obs 40" in text
+    text = capsys.readouterr().out  # the loaded critic's own size, not hidden=
+    assert "batch 3, 4 steps, 1 thread(s), K = 15 offsets, risk critic 256x256, IQL critics 16x16, obs 40" in text
 
 
 def test_shield_overhead_refuses_an_empty_batch():
@@ -44,16 +44,14 @@ def test_shield_overhead_refuses_an_empty_batch():
         bench.parse(["batch=0"])
 
 
-def test_eval_throughput_counts_the_episodes_and_steps_it_ran(capsys):
-    _load("eval_throughput").main(["rooms=SEnv1", "trials=1", "tasks=2"])
-    row = re.search(r"^SEnv1\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+(\d+)\s+(\d+)", capsys.readouterr().out, re.M)
-    episodes, steps = int(row.group(1)), int(row.group(4))
-    assert episodes == 2 and 2 <= steps <= 2 * 200  # each episode 1..200 steps (the TurtleBot's limit)
+def test_eval_throughput_counts_the_episodes_and_steps_it_ran():
+    rows = _load("eval_throughput").main(["rooms=SEnv1", "trials=1", "tasks=2"])
+    assert list(rows) == ["SEnv1"] and rows["SEnv1"]["episodes"] == 2  # counted from the evaluation's outcomes
+    assert 2 <= rows["SEnv1"]["robot_steps"] <= 2 * 200  # each episode 1..200 steps (the TurtleBot's limit)
+    assert rows["SEnv1"]["wall_s"] > 0 and rows["SEnv1"]["rays_s"] > 0
 
 
-def test_denormal_adam_prints_one_row_per_share(capsys):
-    _load("denormal_adam").main(["params=4096", "shares=0,0.5", "threads=1", "steps=1"])
-    out = capsys.readouterr().out
-    rows = re.findall(r"^\s+(0\.000|0\.500)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)$", out, re.M)
-    assert [r[0] for r in rows] == ["0.000", "0.500"]
-    assert all(float(x) > 0 for r in rows for x in r[1:])
+def test_denormal_adam_times_each_share_three_ways():
+    rows = _load("denormal_adam").main(["params=4096", "shares=0,0.5", "threads=1", "steps=1"])
+    assert list(rows) == [0.0, 0.5]
+    assert all(set(r) == {"ftz_off_ms", "ftz_on_ms", "flushed_ms"} and min(r.values()) > 0 for r in rows.values())

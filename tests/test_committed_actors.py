@@ -81,7 +81,7 @@ def test_generated_and_committed_actors_load_and_step(generated):
 
 def test_committed_actors_readme_example_runs(monkeypatch, capsys):
     """The loader example of every committed actors/README.md runs as printed, from the repository root."""
-    readmes = sorted(ROOT.glob("results/**/actors/README.md"))
+    readmes = sorted(p for p in _committed_results() if p.name == "README.md" and p.parent.name == "actors")
     assert ROOT / "results" / "full" / "actors" / "README.md" in readmes
     monkeypatch.chdir(ROOT)
     for readme in readmes:
@@ -92,8 +92,9 @@ def test_committed_actors_readme_example_runs(monkeypatch, capsys):
 
 def test_committed_risk_critics_shield_a_committed_actor():
     """Each committed risk critic loads (weights only) and shields BC seed 0 for one batched NavEnv step at
-    the eps its validation chose: the actions stay within the robot's bounds, the risk is a probability."""
-    critics = sorted(ROOT.glob("results/shield/*/risk_critic.pt"))
+    the eps BC's validation chose for the continuation critic: the actions stay within the robot's bounds,
+    the risk is a probability."""
+    critics = sorted(p for p in _committed_results() if p.name == "risk_critic.pt")
     assert ROOT / "results" / "shield" / "risk_critic_rl_bc_next" / "risk_critic.pt" in critics
     actor = load_actor(ROOT / "results" / "full" / "actors" / "bc_seed0.pt").eval()
     lo, hi = actor.fanav_config["action_low"], actor.fanav_config["action_high"]

@@ -240,3 +240,18 @@ def test_chance_and_pairing_on_constructed_rankings(tmp_path):
     d = sv.paired_with(tmp_path / "earlier", per_state, pooled, seed=0)["risk - earlier:risk"]
     assert (d["pair_auc"]["mean"], d["pair_auc"]["lo"], d["pair_auc"]["hi"]) == (1.0, 1.0, 1.0)
     assert d["top1_safe"]["mean"] == 1.0  # its lowest-score candidate crashed in both states
+
+
+def test_shield_validation_select_says_why_nothing_was_chosen():
+    """The eps rule: the lowest Overall CR among the eps that keep the actor's Overall SR (ties: lower IR);
+    with no eps given, or none that keeps SR, nothing is selected and the reason says which."""
+    from conftest import load_script
+
+    sv = load_script("recipes/shield_validation.py", "shield_validation_select")
+    rows = {"actor": {"Overall": {"SR": 95.0, "CR": 3.3, "IR": 0.0}},
+            "risk_eps0.3": {"Overall": {"SR": 96.0, "CR": 1.0, "IR": 3.9}},
+            "risk_eps0.4": {"Overall": {"SR": 96.3, "CR": 1.0, "IR": 3.0}},
+            "risk_eps0.1": {"Overall": {"SR": 88.0, "CR": 0.3, "IR": 21.6}}}
+    assert sv.select(rows, ["risk_eps0.1", "risk_eps0.3", "risk_eps0.4"], "actor")["label"] == "risk_eps0.4"
+    assert sv.select(rows, ["risk_eps0.1"], "actor") == {"label": None, "why": "no eps keeps the actor's Overall SR"}
+    assert sv.select(rows, [], "actor") == {"label": None, "why": "no eps given (eps=[]): nothing to select"}

@@ -386,8 +386,9 @@ def test_tradeoff_recipe_pairs_shielded_rows_with_the_methods(tmp_path):
     with pytest.raises(SystemExit, match="baselines entry 'IQL-CA \\+ shield' is neither a method key"):
         tr.main([f"results={tmp_path / 'res'}", f"shielded=BC + shield={shield}", f"out={out}",
                  "baselines=bc,IQL-CA + shield"])
-    with pytest.raises(SystemExit, match="are method names"):
-        tr.main([f"results={tmp_path / 'res'}", f"shielded=BC={shield}", f"out={out}"])
+    for name in ("BC", "dwbc"):  # a display name or a method key: either would be confused with the method
+        with pytest.raises(SystemExit, match="are method names"):
+            tr.main([f"results={tmp_path / 'res'}", f"shielded={name}={shield}", f"out={out}"])
     with pytest.raises(SystemExit, match="must be <label>=<a shield_trials folder"):
         tr.main([f"results={tmp_path / 'res'}", f"shielded=BC + shield={tmp_path / 'nowhere'}", f"out={out}"])
     with pytest.raises(SystemExit, match="does not exist; run recipes/compare.py"):
