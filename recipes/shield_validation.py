@@ -44,6 +44,10 @@ outcomes, for paired differences), ``<label>_shield.json`` (intervention counts)
 - 0.5; top-1 safe - the state's share of safe candidates).  ``pair_with=<an earlier out folder>`` pairs
 this run's scorers with that run's (``ranking_states.json``) over the same states: their branch outcomes
 must be equal (the same actor, states, candidates and horizon), else the run is refused in one line.
+``quantiles=0.9,0.95,...`` with ``dataset=`` replaces ``eps`` / ``iql_eps`` by each scorer's own grid: the
+quantiles of its scores on ``pool`` random D_exp rows (the state and the data's action;
+:func:`quantile_eps`, written to ``eps_grid.json``), a rule fixed before any policy result that means the
+same for a probability and for IQL's unbounded ``V - min Q``.
 Rerunning the same command skips the evaluations already on disk (kill-safe for background runs).
 """
 
@@ -103,6 +107,9 @@ class Config:
     rank_from: str = "near"  # "near" (near-obstacle states) | "pre_crash" (the steps before the actor's collisions)
     rank_window: int = 10  # rank_from=pre_crash: that many steps before each collision, its own included
     pair_with: str = ""  # an earlier out folder (ranking_states.json): its scorers paired with this run's
+    quantiles: list[float] = field(default_factory=list)  # each scorer's eps grid from its D_exp levels (not eps=)
+    dataset: str = ""  # quantiles: the dataset whose D_exp rows (s, the data's action) set the grid
+    pool: int = 20_000  # quantiles: random D_exp rows scored
     out: str = "results/shield/run"
     seed: int = 0
     threads: int = 1  # torch threads, and the ranking check's ray-casting threads
@@ -160,6 +167,9 @@ def parse(argv: list[str]) -> Config:
     if cfg.rank_from not in ("near", "pre_crash") or cfg.rank_window < 1:
         raise SystemExit(f"shield_validation.py: rank_from=near or rank_from=pre_crash with rank_window >= 1 "
                          f"(got rank_from={cfg.rank_from!r}, rank_window={cfg.rank_window})")
+    if cfg.quantiles and (not cfg.dataset or cfg.pool < 1 or not all(0 < q < 1 for q in cfg.quantiles)):
+        raise SystemExit(f"shield_validation.py: quantiles= needs values in (0, 1), dataset=<the training dataset> and "
+                         f"pool >= 1 (got quantiles={list(cfg.quantiles)}, dataset={cfg.dataset!r}, pool={cfg.pool})")
     if cfg.candidates not in ("offsets", "policy") or (cfg.candidates == "policy" and not cfg.behaviour):
         raise SystemExit("shield_validation.py: candidates=offsets, or candidates=policy with behaviour=<actor.pt>")
     return cfg
@@ -183,6 +193,29 @@ def rates_row(res, counted, room):
 def deterministic(actor, obs: torch.Tensor) -> torch.Tensor:
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         return actor(TensorDict({OBSERVATION: obs}, [obs.shape[0]])).get(ACTION)
+
+
+@torch.no_grad()
+def quantile_eps(scorer, dataset: str, quantiles, pool: int, seed: int = 0) -> list[float]:
+    """The eps grid of ``scorer`` fixed from the data before any policy result: its scores' ``quantiles``
+    over ``pool`` random D_exp rows of ``dataset`` (the state and the demonstration's own action), each to 4
+    significant digits, repeats dropped.  At quantile q the shield would veto about 1 - q of those successful actions: a
+    grid that means the same for a probability and for an unbounded score such as IQL's ``V - min Q``."""
+    from fanav_trl.learn.data import DatasetError, load_dataset
+
+    try:
+        exp = load_dataset(dataset).data["exp"]
+    except DatasetError as err:
+        raise SystemExit(f"shield_validation.py: dataset={dataset}: {err}") from None
+    n = int(exp.shape[0])
+    if n == 0:
+        raise SystemExit(f"shield_validation.py: dataset={dataset} holds no D_exp rows to set the eps grid from")
+    idx = torch.from_numpy(np.sort(np.random.default_rng(seed).choice(n, min(pool, n), replace=False)))
+    obs = torch.as_tensor(exp.get(OBSERVATION)[idx]).float()
+    act = torch.as_tensor(exp.get(ACTION)[idx]).float()
+    scores = scorer(obs, act).double()
+    grid = [float(f"{float(torch.quantile(scores, float(q))):.4g}") for q in quantiles]
+    return list(dict.fromkeys(grid))  # a coarse score may give one value at two quantiles: run it once
 
 
 def select(rows: dict, labels: list[str], base: str) -> dict:
@@ -215,6 +248,13 @@ def main(argv: list[str] | None = None) -> dict:
         scorers["risk"] = (load_risk_critic(cfg.risk), list(cfg.eps))
     if cfg.iql_run:
         scorers["iql"] = (IQLScore.from_run(load_run(cfg.iql_run)), list(cfg.iql_eps))
+    if cfg.quantiles:  # every scorer's grid from its own levels on D_exp (eps= / iql_eps= are not used)
+        grids = {name: quantile_eps(sc, cfg.dataset, cfg.quantiles, cfg.pool, cfg.seed)
+                 for name, (sc, _) in scorers.items()}
+        scorers = {name: (sc, grids[name]) for name, (sc, _) in scorers.items()}
+        atomic_write(out / "eps_grid.json", lambda tmp: Path(tmp).write_text(json.dumps(
+            {"quantiles": list(cfg.quantiles), "dataset": cfg.dataset, "pool": cfg.pool, "eps": grids}, indent=1)))
+        print(f"[shield_validation] eps from the quantiles {list(cfg.quantiles)} of each score on D_exp: {grids}")
     runs = [("actor", None, None)] + [(f"{name}_eps{e:g}", name, e) for name, (_, es) in scorers.items() for e in es]
     # build every shield first: a bad eps or a mismatched critic fails before any rollout
     policies = {lab: actor if name is None else SafetyShield(actor, scorers[name][0], e, cands)

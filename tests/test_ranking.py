@@ -255,3 +255,40 @@ def test_shield_validation_select_says_why_nothing_was_chosen():
     assert sv.select(rows, ["risk_eps0.1", "risk_eps0.3", "risk_eps0.4"], "actor")["label"] == "risk_eps0.4"
     assert sv.select(rows, ["risk_eps0.1"], "actor") == {"label": None, "why": "no eps keeps the actor's Overall SR"}
     assert sv.select(rows, [], "actor") == {"label": None, "why": "no eps given (eps=[]): nothing to select"}
+
+
+def test_shield_validation_eps_grid_from_the_scores_quantiles_on_d_exp(tmp_path):
+    """quantiles=: each scorer's eps grid is the quantiles of its scores on D_exp (state, the data's action);
+    with a scorer that returns the action's speed, those are the quantiles of D_exp's speeds; the recipe then
+    runs one shield per grid value instead of eps=; bad settings are one-line errors."""
+    from conftest import load_script, write_micro_dataset
+
+    from fanav_trl.learn.data import load_dataset
+    from fanav_trl.learn.models import save_actor
+    from fanav_trl.learn.risk import RiskCritic, make_risk_network, save_risk_critic
+
+    sv = load_script("recipes/shield_validation.py", "shield_validation_quantiles")
+    ds = write_micro_dataset(tmp_path / "ds")
+    speeds = load_dataset(ds).data["exp"].get("action")[:, 0].double()
+
+    class Speed(torch.nn.Module):
+        def forward(self, obs, action):
+            return action[:, 0]
+
+    grid = sv.quantile_eps(Speed(), str(ds), [0.5, 0.9], pool=10_000)  # pool > 320 rows: every D_exp row
+    want = [float(f"{float(torch.quantile(speeds, q)):.4g}") for q in (0.5, 0.9)]
+    assert grid == want and grid[0] < grid[1]
+    assert len({tuple(sv.quantile_eps(Speed(), str(ds), [0.5], pool=50, seed=s)) for s in range(4)}) > 1  # a sample
+
+    torch.manual_seed(0)
+    save_actor(make_actor(40, LOW, HIGH, hidden=(16,)), tmp_path / "actor.pt")
+    save_risk_critic(RiskCritic([make_risk_network(40, 2, (16,))], obs_dim=40), tmp_path / "risk.pt")
+    res = sv.main([f"actor={tmp_path / 'actor.pt'}", f"risk={tmp_path / 'risk.pt'}", "rooms=SEnv3", "tasks=2",
+                   "max_steps=10", "eps=[0.3]", "rank_states=0", f"dataset={ds}", "quantiles=0.5,0.99",
+                   f"out={tmp_path / 'out'}"])
+    saved = json.loads((tmp_path / "out" / "eps_grid.json").read_text())
+    assert saved["quantiles"] == [0.5, 0.99] and len(saved["eps"]["risk"]) == 2
+    assert set(res["rates"]) == {"actor"} | {f"risk_eps{e:g}" for e in saved["eps"]["risk"]}  # not eps=0.3
+    for bad in (["quantiles=0.5"], [f"dataset={ds}", "quantiles=1.5"], [f"dataset={ds}", "quantiles=0.5", "pool=0"]):
+        with pytest.raises(SystemExit, match=r"^shield_validation.py: quantiles= needs values in \(0, 1\)"):
+            sv.parse([f"risk={tmp_path / 'risk.pt'}", *bad])
