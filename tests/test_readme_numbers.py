@@ -52,7 +52,7 @@ def expected(label: str) -> list[str]:
         method, base = m.groups()
         cells = {metric: pairs[(method, base, metric)] for metric in ("SR", "CR")}
         return [cells[col.split()[1]][col.split()[0]] for col in COLUMNS]
-    name = re.sub(r" \((?:IQL on D_exp only|the paper's method|risk critic, eps [\d.]+|eps [\d.]+)\)$", "", label)
+    name = re.sub(r" \([^()]*\)$", "", label)  # "BC + shield (first critic, eps 0.6)" -> "BC + shield"
     return [ci[name][col] for col in COLUMNS]
 
 
