@@ -18,7 +18,8 @@ policy per seed, as :func:`fanav_trl.evaluate.find_checkpoints` reads it) or a p
 - ``long_horizon=1`` also runs the long-horizon suite (``envs/suites/long_horizon``: the former SEnv2
   maze and SEnv3 doorway rooms, 3 x 50 evaluation tasks) and reports it in its own table;
 - ``lh_tasks=50`` tasks per trial there; ``max_steps=`` episode limit (default: the robot's 200);
-- ``out=results/generalize`` output folder.
+- ``out=results/generalize`` output folder; ``workers=1`` policy files evaluated at once (one process each:
+  ``workers=2`` halves the wall time on two cores, the same results).
 
 Outputs: ``curve.csv`` (label, density, SR / CR / TR with 95% bootstrap intervals), ``curve.png``
 (SR and CR against density, one line per label), ``long_horizon.md`` / ``.csv``, ``paired.md`` /
@@ -74,6 +75,7 @@ class GeneralizeConfig:
     lh_tasks: int = 50
     max_steps: int = 0  # 0: the robot profile's
     out: str = "results/generalize"
+    workers: int = 1  # policy files evaluated at once (one process each); the results do not depend on it
 
 
 def parse(argv: list[str]) -> tuple[GeneralizeConfig, dict[str, list[Path]]]:
@@ -100,8 +102,8 @@ def parse(argv: list[str]) -> tuple[GeneralizeConfig, dict[str, list[Path]]]:
             raise SystemExit(str(e)) from None
     if not policies:
         raise SystemExit("name at least one policy: label=<run folder or actor.pt> (see the docstring)")
-    if cfg.rooms < 1 or cfg.tasks < 1 or not cfg.densities:
-        raise SystemExit("rooms and tasks must be >= 1 and densities non-empty, e.g. densities=0.04,0.08,0.12")
+    if cfg.rooms < 1 or cfg.tasks < 1 or not cfg.densities or cfg.workers < 1:
+        raise SystemExit("rooms, tasks and workers must be >= 1 and densities non-empty, e.g. densities=0.04,0.08,0.12")
     return cfg, policies
 
 
@@ -123,17 +125,17 @@ def main(argv=None) -> int:
     outcomes: dict[str, dict[str, dict[str, np.ndarray]]] = {}  # label -> suite -> metric -> [seeds, tasks]
     for label, paths in policies.items():
         t1 = time.time()
-        per_density = {d: [] for d in suite}  # d -> per seed [rooms, tasks] outcome dicts
+        per_density = {}  # d -> per seed [rooms, tasks] outcome dicts
+        for d, scs in suite.items():  # every seed's file at once, `workers` processes
+            results = _evaluate(paths, out, cfg.workers, scenarios=scs, trials=1, tasks=cfg.tasks, max_steps=steps,
+                                keep_trajectories=False)
+            per_density[d] = [{m: np.stack([res.episodes[sc.name][m].numpy()[0] for sc in scs]) for _, m in METRICS}
+                              for res in results]
         lh_eps = {r: [] for r in lh}
-        for p in paths:
-            for d, scs in suite.items():
-                res = _evaluate(p, out, scenarios=scs, trials=1, tasks=cfg.tasks, max_steps=steps,
+        if lh:
+            results = _evaluate(paths, out, cfg.workers, scenarios=lh, trials=3, tasks=cfg.lh_tasks, max_steps=steps,
                                 keep_trajectories=False)
-                per_density[d].append({m: np.stack([res.episodes[sc.name][m].numpy()[0] for sc in scs])
-                                       for _, m in METRICS})
-            if lh:
-                res = _evaluate(p, out, scenarios=lh, trials=3, tasks=cfg.lh_tasks, max_steps=steps,
-                                keep_trajectories=False)
+            for res in results:
                 for r, sc in zip(lh, res.episodes):
                     lh_eps[r].append({m: res.episodes[sc][m].numpy() for _, m in METRICS})
         outcomes[label] = {f"density {d:g}": {m: np.stack([s[m].reshape(-1) for s in seeds]) for _, m in METRICS}
@@ -201,10 +203,11 @@ def cache_name(path: Path, **evaluator_kwargs) -> str:
     return cache_file(path, content=_content(evaluator_kwargs), **evaluator_kwargs).name
 
 
-def _evaluate(path: Path, out: Path, **evaluator_kwargs) -> EvalResult:
-    """One policy file under one Evaluator setting, read from ``out/cache/`` when it was evaluated before."""
-    return evaluate_cached([path], cache_dir=out / "cache", content=_content(evaluator_kwargs),
-                           trajectories=False, **evaluator_kwargs)[0]
+def _evaluate(paths: list[Path], out: Path, workers: int, **evaluator_kwargs) -> list[EvalResult]:
+    """Policy files under one Evaluator setting, ``workers`` at a time, each read from ``out/cache/`` when it
+    was evaluated before (and written there when it was not, as soon as its group finishes)."""
+    return evaluate_cached(paths, workers=workers, cache_dir=out / "cache", content=_content(evaluator_kwargs),
+                           trajectories=False, **evaluator_kwargs)
 
 
 def _paired_rows(outcomes: dict) -> list[dict]:

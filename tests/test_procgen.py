@@ -137,6 +137,13 @@ def test_generalize_recipe_tiny(tmp_path):
                          capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert pat.returncode == 0, pat.stderr[-2000:]
     assert [r["seeds"] for r in csv.DictReader(open(tmp_path / "pat" / "curve.csv"))] == ["2", "2"]
+    # workers=2: the two seeds' files in two processes at once, the same tables
+    par = subprocess.run([*cmd[:2], f"BC={tmp_path}/bc_seed*.pt", f"same={tmp_path}/bc_seed*.pt", "densities=0.0",
+                          "rooms=1", "tasks=2", "long_horizon=0", "max_steps=20", "workers=2",
+                          f"out={tmp_path / 'par'}"], capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert par.returncode == 0, par.stderr[-2000:]
+    for name in ("curve.csv", "paired.csv"):
+        assert (tmp_path / "par" / name).read_text() == (tmp_path / "pat" / name).read_text(), name
     # the same actors under two labels: paired per task, every difference is exactly zero
     paired = list(csv.DictReader(open(tmp_path / "pat" / "paired.csv")))
     assert [(r["label"], r["against"], r["suite"]) for r in paired] == [("same", "BC", "density 0")]
@@ -168,3 +175,5 @@ def test_generalize_recipe_tiny(tmp_path):
     bad = subprocess.run([sys.executable, str(ROOT / "recipes" / "generalize.py"), "rooms=2"], capture_output=True,
                          text=True, cwd=ROOT)
     assert bad.returncode != 0 and "name at least one policy" in bad.stderr and "Traceback" not in bad.stderr
+    bad = subprocess.run([*cmd[:3], "workers=0"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode != 0 and "workers must be >= 1" in bad.stderr and "Traceback" not in bad.stderr
