@@ -202,7 +202,7 @@ def data_path(cfg: dict) -> str:
         return cfg["dataset"]
     collect = {k: v for k, v in cfg["collect"].items() if k != "calibration" or v}  # unset: the older folder names
     tag = settings_tag(collect, cfg["robot"])
-    return cfg["dataset"] or cfg["data_dir"] or f"data/compare_{Path(cfg['name']).name}_{tag}"
+    return cfg["data_dir"] or f"data/compare_{Path(cfg['name']).name}_{tag}"
 
 
 def stage_data(cfg: dict, launcher=None) -> tuple[str, dict]:

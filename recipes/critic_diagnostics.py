@@ -221,17 +221,11 @@ def checkpoint_report(runs: dict[str, list[Path]], o: dict, fig_path: Path | Non
 
     t0 = time.perf_counter()
     try:
-        ds = load_dataset(o["dataset"])
-    except DatasetError as err:
+        n_exp = int(load_dataset(o["dataset"]).data["exp"].shape[0])
+        rng = np.random.default_rng(o["seed"])  # the pool's draw, then the near-obstacle sample's
+        obs, act = dg.exp_pool(o["dataset"], o["pool"], rng)
+    except (DatasetError, ValueError) as err:
         raise SystemExit(f"dataset={o['dataset']}: {err}") from None
-    exp = ds.data["exp"]
-    n_exp = int(exp.shape[0])
-    if n_exp == 0:
-        raise SystemExit(f"dataset={o['dataset']} holds no D_exp rows")
-    rng = np.random.default_rng(o["seed"])
-    pool_idx = np.sort(rng.choice(n_exp, min(o["pool"], n_exp), replace=False))
-    obs = torch.as_tensor(exp.get("observation")[torch.from_numpy(pool_idx)]).float().clone()
-    act = torch.as_tensor(exp.get("action")[torch.from_numpy(pool_idx)]).float().clone()
 
     models: dict[str, list] = {}
     skipped = []

@@ -46,8 +46,8 @@ this run's scorers with that run's (``ranking_states.json``) over the same state
 must be equal (the same actor, states, candidates and horizon), else the run is refused in one line.
 ``quantiles=0.9,0.95,...`` with ``dataset=`` replaces ``eps`` / ``iql_eps`` by each scorer's own grid: the
 quantiles of its scores on ``pool`` random D_exp rows (the state and the data's action;
-:func:`quantile_eps`, written to ``eps_grid.json``), a rule fixed before any policy result that means the
-same for a probability and for IQL's unbounded ``V - min Q``.
+:func:`~fanav_trl.diagnostics.exp_pool`, :func:`quantile_eps`; ``eps_grid.json``), a rule fixed before
+any policy result that means the same for a probability and for IQL's unbounded ``V - min Q``.
 Rerunning the same command skips the evaluations already on disk (kill-safe for background runs).
 """
 
@@ -67,7 +67,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fanav_trl.config import parse_config  # noqa: E402
-from fanav_trl.diagnostics import load_run, near_obstacle, pre_crash_rows  # noqa: E402
+from fanav_trl.diagnostics import exp_pool, load_run, near_obstacle, pre_crash_rows  # noqa: E402
 from fanav_trl.diagnostics.ranking import (  # noqa: E402
     branch_crashes,
     paired_ranking_difference,
@@ -77,6 +77,7 @@ from fanav_trl.diagnostics.ranking import (  # noqa: E402
 from fanav_trl.evaluate import Evaluator, load_policy  # noqa: E402
 from fanav_trl.files import atomic_write  # noqa: E402
 from fanav_trl.keys import ACTION, OBSERVATION  # noqa: E402
+from fanav_trl.learn.data import DatasetError  # noqa: E402
 from fanav_trl.learn.risk import load_risk_critic  # noqa: E402
 from fanav_trl.shield import (  # noqa: E402
     InterventionCounter,
@@ -196,23 +197,12 @@ def deterministic(actor, obs: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def quantile_eps(scorer, dataset: str, quantiles, pool: int, seed: int = 0) -> list[float]:
+def quantile_eps(scorer, obs: torch.Tensor, act: torch.Tensor, quantiles) -> list[float]:
     """The eps grid of ``scorer`` fixed from the data before any policy result: its scores' ``quantiles``
-    over ``pool`` random D_exp rows of ``dataset`` (the state and the demonstration's own action), each to 4
-    significant digits, repeats dropped.  At quantile q the shield would veto about 1 - q of those successful actions: a
-    grid that means the same for a probability and for an unbounded score such as IQL's ``V - min Q``."""
-    from fanav_trl.learn.data import DatasetError, load_dataset
-
-    try:
-        exp = load_dataset(dataset).data["exp"]
-    except DatasetError as err:
-        raise SystemExit(f"shield_validation.py: dataset={dataset}: {err}") from None
-    n = int(exp.shape[0])
-    if n == 0:
-        raise SystemExit(f"shield_validation.py: dataset={dataset} holds no D_exp rows to set the eps grid from")
-    idx = torch.from_numpy(np.sort(np.random.default_rng(seed).choice(n, min(pool, n), replace=False)))
-    obs = torch.as_tensor(exp.get(OBSERVATION)[idx]).float()
-    act = torch.as_tensor(exp.get(ACTION)[idx]).float()
+    over D_exp rows ``(obs, act)`` (the state and the demonstration's own action,
+    :func:`fanav_trl.diagnostics.exp_pool`), each to 4 significant digits, repeats dropped.  At quantile q
+    the shield would veto about 1 - q of those successful actions: a grid that means the same for a
+    probability and for an unbounded score such as IQL's ``V - min Q``."""
     scores = scorer(obs, act).double()
     grid = [float(f"{float(torch.quantile(scores, float(q))):.4g}") for q in quantiles]
     return list(dict.fromkeys(grid))  # a coarse score may give one value at two quantiles: run it once
@@ -249,8 +239,11 @@ def main(argv: list[str] | None = None) -> dict:
     if cfg.iql_run:
         scorers["iql"] = (IQLScore.from_run(load_run(cfg.iql_run)), list(cfg.iql_eps))
     if cfg.quantiles:  # every scorer's grid from its own levels on D_exp (eps= / iql_eps= are not used)
-        grids = {name: quantile_eps(sc, cfg.dataset, cfg.quantiles, cfg.pool, cfg.seed)
-                 for name, (sc, _) in scorers.items()}
+        try:
+            obs, act = exp_pool(cfg.dataset, cfg.pool, cfg.seed)  # one pool for every scorer
+        except (DatasetError, ValueError) as err:
+            raise SystemExit(f"shield_validation.py: dataset={cfg.dataset}: {err}") from None
+        grids = {name: quantile_eps(sc, obs, act, cfg.quantiles) for name, (sc, _) in scorers.items()}
         scorers = {name: (sc, grids[name]) for name, (sc, _) in scorers.items()}
         atomic_write(out / "eps_grid.json", lambda tmp: Path(tmp).write_text(json.dumps(
             {"quantiles": list(cfg.quantiles), "dataset": cfg.dataset, "pool": cfg.pool, "eps": grids}, indent=1)))

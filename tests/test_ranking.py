@@ -263,6 +263,7 @@ def test_shield_validation_eps_grid_from_the_scores_quantiles_on_d_exp(tmp_path)
     runs one shield per grid value instead of eps=; bad settings are one-line errors."""
     from conftest import load_script, write_micro_dataset
 
+    from fanav_trl.diagnostics import exp_pool
     from fanav_trl.learn.data import load_dataset
     from fanav_trl.learn.models import save_actor
     from fanav_trl.learn.risk import RiskCritic, make_risk_network, save_risk_critic
@@ -275,10 +276,14 @@ def test_shield_validation_eps_grid_from_the_scores_quantiles_on_d_exp(tmp_path)
         def forward(self, obs, action):
             return action[:, 0]
 
-    grid = sv.quantile_eps(Speed(), str(ds), [0.5, 0.9], pool=10_000)  # pool > 320 rows: every D_exp row
+    obs, act = exp_pool(ds, 10_000)  # pool > 320 rows: every D_exp row, in row order
+    assert obs.shape == (320, 40) and torch.equal(act[:, 0].double(), speeds)
+    grid = sv.quantile_eps(Speed(), obs, act, [0.5, 0.9])
     want = [float(f"{float(torch.quantile(speeds, q)):.4g}") for q in (0.5, 0.9)]
     assert grid == want and grid[0] < grid[1]
-    assert len({tuple(sv.quantile_eps(Speed(), str(ds), [0.5], pool=50, seed=s)) for s in range(4)}) > 1  # a sample
+    assert sv.quantile_eps(Speed(), obs, act, [0.5, 0.5, 0.9]) == want  # a repeated value is run once
+    small = [exp_pool(ds, 50, seed=s)[1] for s in (0, 0, 1)]  # 50 rows: a seeded sample
+    assert small[0].shape == (50, 2) and torch.equal(small[0], small[1]) and not torch.equal(small[0], small[2])
 
     torch.manual_seed(0)
     save_actor(make_actor(40, LOW, HIGH, hidden=(16,)), tmp_path / "actor.pt")

@@ -32,7 +32,9 @@ runs them on a folder of runs and writes the report), one module per link:
   rollout's collisions); :func:`state_ranking` / :func:`ranking_metrics` /
   :func:`paired_ranking_difference`: does a score (risk critic, IQL's ``V - min Q``) rank them by outcome?
 
-:mod:`~fanav_trl.diagnostics.tensors` holds what they share (float32 conversion, chunked network calls).
+:func:`~fanav_trl.diagnostics.pool.exp_pool` draws the fixed pool of D_exp rows (states and data actions)
+they are measured on; :mod:`~fanav_trl.diagnostics.tensors` holds what they share (float32 conversion,
+chunked network calls).
 Every name is importable from ``fanav_trl.diagnostics``.  Units: actions are (v [m/s], w [rad/s]);
 observations follow :mod:`fanav_trl.sim.observation` (``lidar_bins`` min-pooled sectors / 5 m, goal
 distance / 10 m, goal angle / pi, v / v_max, w / w_max).
@@ -51,6 +53,7 @@ from fanav_trl.diagnostics.advantage import (
 from fanav_trl.diagnostics.checkpoint import RunModels, checkpoint_steps, deterministic, load_run
 from fanav_trl.diagnostics.contrast import ActionContrast, action_contrast, near_obstacle, offsets
 from fanav_trl.diagnostics.distance import policy_distance, policy_distances
+from fanav_trl.diagnostics.pool import exp_pool
 from fanav_trl.diagnostics.ranking import (
     branch_crashes,
     paired_ranking_difference,
@@ -78,6 +81,7 @@ __all__ = [
     "policy_distance",
     "policy_distances",
     "deterministic",
+    "exp_pool",
     "make_sim",
     "observations_at",
     "sample_states",
