@@ -1,6 +1,7 @@
 """Training runs: losses go down, V separates crash from success states, exact resume, refusals."""
 
 import json
+import math
 
 import pytest
 import torch
@@ -266,7 +267,9 @@ def test_the_peer_methods_train_through_the_recipe(tmp_path, method):
     argv = [f"dataset={ds}", f"run_dir={tmp_path / 'runs'}", f"method={method}", "steps=20", "hidden=32,32",
             "batch_size=32", "steps_per_epoch=10", "log_every=10", "progress=false"]  # fmt: skip
     (result,) = recipe.main(argv)
-    assert result.step == 20
+    assert result.step == 20 and result.resumed_from == 0
+    assert [row["step"] for row in result.history] == [10, 20]  # log_every=10
+    assert all(math.isfinite(v) for row in result.history for k, v in row.items() if k.startswith("loss_"))
     cfg = json.loads((result.run_dir / "config.json").read_text())
     assert cfg["method"] == method and cfg["steps"] == 20
     actor = load_actor(result.actor_path)
