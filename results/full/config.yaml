@@ -13,6 +13,7 @@ demonstrator:
 - runs/demonstrator/demonstrator.pt
 methods:
 - bc
+- iql_dm
 - iql_so
 - iql_ca
 seeds:
