@@ -16,6 +16,7 @@ methods:
 - iql_dm
 - iql_so
 - iql_ca
+- dwbc
 seeds:
 - 0
 - 1
@@ -23,26 +24,8 @@ seeds:
 - 3
 - 4
 robot: turtlebot
-collect:
-  scenario: SEnv1
-  total: 200000
-  exp_ratio: 0.9
-  policy: results/rl_policy/rl_policy.pt
-  seed: 0
-  workers: 1
-  num_envs: 8
-  frames_per_batch: 25
-  segment: 20000
-  p_arm: 0.2
-  inject: none
-  noise: sample
-  noise_scale: 0.424
-  noise_std:
-  - 0.05
-  - 0.3
-  noise_corr: 0.8
-  calibration: results/datasets/calibration_rl_policy.json
-  progress: true
+collect: 'not used: dataset=data/SEnv1_200k_rl was given (its metadata.json records
+  how it was collected)'
 train:
   steps: 300000
   steps_per_epoch: 1000
