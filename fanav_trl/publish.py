@@ -125,12 +125,15 @@ def published_runs(folder: str | Path, fingerprint: Mapping) -> dict:
 
 
 def save_actors(folder: str | Path, chosen: Mapping, fingerprint: Mapping, *, name: str, rule: str,
-                robot: str, display=str, root: str | Path | None = None) -> dict:
+                robot: str, display=str, root: str | Path | None = None, order=()) -> dict:
     """Publish ``chosen`` (``{method: {seed: (actor file, step or None, validation rates or None)}}``):
     ``actors/<method>_seed<s>.pt`` (copied only when the weights changed; other ``*.pt`` there are kept,
-    never deleted), their ``selection.json`` entries and ``actors/README.md`` (rows: the chosen runs;
-    ``display`` names a method; the README's example path is relative to ``root``).
-    Returns ``{file: (method, seed, step)}``."""
+    never deleted), their ``selection.json`` entries and ``actors/README.md`` (``display`` names a method;
+    the README's example path is relative to ``root``).  The README's rows are every run published with
+    this fingerprint whose file is unchanged (what :func:`published_runs` would reuse): the chosen runs and
+    those of earlier sittings, so publishing one more seed keeps the others' rows; methods in the order of
+    ``order`` (then in the order first seen), seeds ascending.  Returns ``{file: (method, seed, step)}``
+    of the chosen runs."""
     import torch
 
     from fanav_trl.learn.runfolder import copy_actor
@@ -139,9 +142,6 @@ def save_actors(folder: str | Path, chosen: Mapping, fingerprint: Mapping, *, na
     out = folder / "actors"
     out.mkdir(parents=True, exist_ok=True)
     files = {f"{m}_seed{s}.pt": (m, s, st, p, v) for m, per in chosen.items() for s, (p, st, v) in per.items()}
-    stale = sorted(q.name for q in out.glob("*.pt") if q.name not in files)
-    if stale:
-        print(f"[publish] {out} also holds {', '.join(stale)} (kept; not in this README)")
     record, tag = _read(folder), digest(fingerprint)
     for fname, (m, s, st, p, v) in files.items():
         if Path(p).resolve() != (out / fname).resolve():
@@ -153,7 +153,14 @@ def save_actors(folder: str | Path, chosen: Mapping, fingerprint: Mapping, *, na
                          "sha1": file_sha1(out / fname), "fingerprint": tag, "settings": dict(fingerprint)}
     atomic_write(out / SELECTION, lambda tmp: Path(tmp).write_text(json.dumps(record, indent=1, sort_keys=True,
                                                                               default=str) + "\n"), durable=False)
-    rows = "\n".join(f"| `{n}` | {display(m)} | {s} | {st} |" for n, (m, s, st, _, _) in files.items())
+    listed = {n: (e["method"], int(e["seed"]), int(e["step"])) for n, e in record.items()
+              if e.get("fingerprint") == tag and (out / n).is_file() and file_sha1(out / n) == e.get("sha1")}
+    stale = sorted(q.name for q in out.glob("*.pt") if q.name not in listed)
+    if stale:
+        print(f"[publish] {out} also holds {', '.join(stale)} (kept; another fingerprint or changed: not in the README)")
+    rank = {m: i for i, m in enumerate(dict.fromkeys([*order, *chosen, *(v[0] for v in listed.values())]))}
+    rows = "\n".join(f"| `{n}` | {display(m)} | {s} | {st} |"
+                      for n, (m, s, st) in sorted(listed.items(), key=lambda kv: (rank[kv[1][0]], kv[1][1])))
     last_method = list(chosen)[-1]
     example = out / next(n for n, v in files.items() if v[0] == last_method)
     if root is not None:  # lexically first (a results folder that is a symlink), then resolved

@@ -128,7 +128,8 @@ def run_compare(cfg: dict, argv: list[str], launcher=None) -> dict:
     chosen = {m: {s: published.get((m, s)) or chosen[m][s] for s in cfg["seeds"]} for m in cfg["methods"]}
     rule = "final actors" if cfg["select"] == "final" else f"selected on validation tasks of {cfg['select_rooms']}"
     actors = publish.save_actors(folder, chosen, fp, name=Path(cfg["name"]).name, rule=rule, robot=cfg["robot"],
-                                 display=lambda m: METHODS[m].display, root=ROOT)
+                                 display=lambda m: METHODS[m].display, root=ROOT,
+                                 order=list(METHODS))
     # the evaluation runs the published files (their caches sit beside them, wherever they were trained)
     chosen = {m: {s: (folder / "actors" / f"{m}_seed{s}.pt", st, v) for s, (_, st, v) in per.items()}
               for m, per in chosen.items()}
