@@ -157,7 +157,8 @@ def save_actors(folder: str | Path, chosen: Mapping, fingerprint: Mapping, *, na
               if e.get("fingerprint") == tag and (out / n).is_file() and file_sha1(out / n) == e.get("sha1")}
     stale = sorted(q.name for q in out.glob("*.pt") if q.name not in listed)
     if stale:
-        print(f"[publish] {out} also holds {', '.join(stale)} (kept; another fingerprint or changed: not in the README)")
+        print(f"[publish] {out} also holds {', '.join(stale)} (kept; another fingerprint or changed: "
+              "not in the README)")
     rank = {m: i for i, m in enumerate(dict.fromkeys([*order, *chosen, *(v[0] for v in listed.values())]))}
     rows = "\n".join(f"| `{n}` | {display(m)} | {s} | {st} |"
                       for n, (m, s, st) in sorted(listed.items(), key=lambda kv: (rank[kv[1][0]], kv[1][1])))
